@@ -1,0 +1,54 @@
+"""The single command ``se3gym``.
+
+Each subcommand lives in its own module, imported only when it runs, so ``se3gym --help`` is fast.
+A subcommand module defines ``build_parser(parser: argparse.ArgumentParser) -> None`` (adding its
+arguments) and ``run(args: argparse.Namespace) -> int``.
+To add a subcommand, add one line to ``COMMANDS``.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, one-line help). Only subcommands that exist are listed.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "bench": ("se3gym.bench.cli", "run a benchmark: table on stdout, JSON/Markdown under docs/results/"),
+}
+
+
+def _top_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="se3gym",
+        description="Learned SE(3) trajectories under left-invariant metrics, flown on a simulated quadrotor.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="subcommands:\n" + "\n".join(f"  {k:<12} {h}" for k, (_, h) in COMMANDS.items())
+        + "\n\nRun 'se3gym COMMAND --help' for the options of one subcommand.",
+    )
+    p.add_argument("command", choices=sorted(COMMANDS), metavar="COMMAND", help="one of: " + ", ".join(COMMANDS))
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
+        top = _top_parser()
+        if not argv or argv[0] in ("-h", "--help"):
+            top.print_help()
+            return 0
+        top.parse_args(argv[:1])  # exits with argparse's error naming the valid choices
+        return 2
+    name = argv[0]
+    module = importlib.import_module(COMMANDS[name][0])
+    parser = argparse.ArgumentParser(prog=f"se3gym {name}", description=COMMANDS[name][1])
+    module.build_parser(parser)
+    args = parser.parse_args(argv[1:])
+    try:
+        return int(module.run(args) or 0)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"se3gym {name}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
