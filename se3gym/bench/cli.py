@@ -1,6 +1,7 @@
 """``se3gym bench RUNNER``: each runner prints a Markdown table and writes JSON + Markdown.
 
 A runner module defines ``build_parser(parser)`` and ``run(args) -> int``; register it in ``RUNNERS``.
+Runner modules are imported only when they run.
 """
 from __future__ import annotations
 
@@ -9,16 +10,23 @@ import importlib
 
 RUNNERS: dict[str, tuple[str, str]] = {
     "geometry": ("se3gym.bench.geometry", "timings of the geometry core (exp/log, integration, energy, EL)"),
+    "flight": ("se3gym.bench.flight", "quadrotor tracking errors and real-time factor (quad_sim)"),
 }
 
 
 def build_parser(parser: argparse.ArgumentParser) -> None:
-    sub = parser.add_subparsers(dest="runner", required=True, metavar="RUNNER")
-    for name, (mod, help_) in RUNNERS.items():
-        p = sub.add_parser(name, help=help_, description=help_)
-        p.set_defaults(_runner_module=mod)
-        importlib.import_module(mod).build_parser(p)
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.epilog = "runners:\n" + "\n".join(f"  {k:<10} {h}" for k, (_, h) in RUNNERS.items()) + (
+        "\n\nRun 'se3gym bench RUNNER --help' for the options of one runner."
+    )
+    parser.add_argument("runner", choices=list(RUNNERS), metavar="RUNNER", help="one of: " + ", ".join(RUNNERS))
+    parser.add_argument("runner_args", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
 
 
 def run(args: argparse.Namespace) -> int:
-    return int(importlib.import_module(args._runner_module).run(args) or 0)
+    name = args.runner
+    module_name, help_ = RUNNERS[name]
+    module = importlib.import_module(module_name)
+    p = argparse.ArgumentParser(prog=f"se3gym bench {name}", description=help_)
+    module.build_parser(p)
+    return int(module.run(p.parse_args(args.runner_args)) or 0)

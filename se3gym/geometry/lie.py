@@ -96,3 +96,15 @@ def Ad(g: Tensor) -> Tensor:
     D = _skew(g[..., :3, 3]) @ R
     Z = torch.zeros_like(R)
     return torch.cat((torch.cat((R, Z), -1), torch.cat((D, R), -1)), -2)
+
+
+def coad(x: Tensor, mu: Tensor) -> Tensor:
+    """``ad(x)^T mu`` for (..., 6) twist ``x`` and (..., 6) covector ``mu``, with cross products.
+
+    With ``mu = (m_w, m_v)``: ``ad(x)^T mu = (m_w × w_x + m_v × v_x, m_v × w_x)``.
+    """
+    wx, vx = x[..., :3], x[..., 3:]
+    mw, mv = mu[..., :3], mu[..., 3:]
+    return torch.cat(
+        (torch.linalg.cross(mw, wx) + torch.linalg.cross(mv, vx), torch.linalg.cross(mv, wx)), -1
+    )

@@ -1,0 +1,50 @@
+"""Register ``SE3Waypoints-v0`` with Gymnasium on ``import se3gym`` without importing Gymnasium.
+
+``se3gym.geometry`` must stay free of gymnasium/mujoco (STYLE.md), yet ``import se3gym`` followed by
+``gymnasium.make("SE3Waypoints-v0")`` must work. So: if gymnasium is already imported, register now;
+otherwise a post-import hook registers the moment gymnasium's own import finishes.
+"""
+from __future__ import annotations
+
+import importlib.abc
+import importlib.machinery
+import sys
+
+ENV_ID = "SE3Waypoints-v0"
+ENTRY_POINT = "se3gym.envs.waypoints:SE3WaypointsEnv"
+MAX_EPISODE_STEPS = 64
+
+
+def register_envs() -> None:
+    """Register the se3gym environments with gymnasium (idempotent)."""
+    import gymnasium
+
+    if ENV_ID not in gymnasium.registry:
+        gymnasium.register(id=ENV_ID, entry_point=ENTRY_POINT, max_episode_steps=MAX_EPISODE_STEPS)
+
+
+class _GymnasiumHook(importlib.abc.MetaPathFinder):
+    """Finds nothing itself; wraps gymnasium's loader so registration runs after it executes."""
+
+    def find_spec(self, fullname, path, target=None):
+        if fullname != "gymnasium":
+            return None
+        sys.meta_path.remove(self)  # one shot: find the real spec with the remaining finders
+        spec = importlib.machinery.PathFinder.find_spec(fullname, path)
+        if spec is None or spec.loader is None:
+            return spec
+        exec_module = spec.loader.exec_module
+
+        def exec_then_register(module):
+            exec_module(module)
+            register_envs()
+
+        spec.loader.exec_module = exec_then_register
+        return spec
+
+
+def install() -> None:
+    if "gymnasium" in sys.modules:
+        register_envs()
+    elif not any(isinstance(f, _GymnasiumHook) for f in sys.meta_path):
+        sys.meta_path.insert(0, _GymnasiumHook())

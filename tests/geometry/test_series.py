@@ -1,0 +1,40 @@
+"""The series switch table: accuracy of value and d/dt of every coefficient, in each dtype."""
+import pytest
+import torch
+
+from se3gym.geometry import _series
+
+mp = pytest.importorskip("mpmath")
+from se3gym.geometry import _measure  # noqa: E402  (needs mpmath)
+
+BOUND = {torch.float32: (1e-6, 5e-5), torch.float64: (1e-14, 1e-12)}
+
+
+@pytest.mark.parametrize("kind", sorted(_series.SWITCH))
+def test_switch_table_accuracy(kind, dtype):
+    t = _measure.grid(kind, dtype, n=150)
+    t_s = _series.SWITCH[kind][dtype][0]
+    t = torch.cat((t, torch.tensor([t_s * (1 - 1e-6), t_s * (1 + 1e-6)], dtype=torch.float64).to(dtype)))
+    t = t[t <= _measure._T_MAX.get(kind, 10.0)].sort().values
+    ev, ed = _measure.errors(kind, t, _series.SWITCH[kind][dtype], _measure.reference(kind, t))
+    bv, bd = BOUND[dtype]
+    assert ev <= bv and ed <= bd, (kind, ev, ed)
+
+
+def test_bad_switch_is_detected():
+    """A closed form used down to tiny angles fails the same bounds (the test can fail)."""
+    t = _measure.grid("q3", torch.float64, n=150)
+    ev, ed = _measure.errors("q3", t, (1e-8, 1), _measure.reference("q3", t))
+    assert max(ev, ed) > 1e-6
+
+
+def test_taylor_coefficients_exact():
+    """Leading coefficients against hand-derived values."""
+    tab = _series.TAYLOR
+    assert tab["sinc"][:3] == pytest.approx((1, -1 / 6, 1 / 120))
+    assert tab["cosc"][:3] == pytest.approx((1 / 2, -1 / 24, 1 / 720))
+    assert tab["sinc3"][:3] == pytest.approx((1 / 6, -1 / 120, 1 / 5040))
+    assert tab["cosc4"][:3] == pytest.approx((1 / 24, -1 / 720, 1 / 40320))
+    assert tab["q3"][:3] == pytest.approx((1 / 120, -1 / 2520, 1 / 120960))
+    assert tab["jinv"][:3] == pytest.approx((1 / 12, 1 / 720, 1 / 30240))
+    assert tab["log_scale"][:3] == pytest.approx((1, 1 / 6, 3 / 40))
