@@ -13,7 +13,11 @@ import sys
 
 # name -> (module, one-line help). Only subcommands that exist are listed.
 COMMANDS: dict[str, tuple[str, str]] = {
+    "fly": ("se3gym.fly_cli", "plan a waypoint course with the generator and fly it in MuJoCo (the main job)"),
     "bench": ("se3gym.bench.cli", "run a benchmark: table on stdout, JSON/Markdown under docs/results/"),
+    "data": ("se3gym.data_cli", "generate the boundary-value problem dataset (shards + meta.json)"),
+    "train": ("se3gym.generator.train_cli", "train the trajectory generator (curriculum, checkpoints, resume)"),
+    "rl": ("policies.cli", "residual RL on SE3Waypoints-v0: 'rl train' (PPO/SAC) and 'rl eval' (vs zero residual)"),
 }
 
 

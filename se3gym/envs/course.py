@@ -1,0 +1,210 @@
+"""Waypoint courses for the quadrotor: a start state and K waypoint poses (position + heading),
+optionally with boundary twists; random courses by seed; course files (JSON or TOML).
+
+A course file::
+
+    {"start": {"position": [0, 0, 1], "yaw": 0.0},
+     "waypoints": [
+        {"position": [0.5, 0.0, 1.2], "yaw": 0.5},
+        {"position": [0.8, 0.4, 1.0], "yaw": 1.0, "twist": [0, 0, 0, 0.1, 0, 0], "twist_dot": [0, 0, 0, 0, 0, 0]}
+     ]}
+
+Positions in metres (world frame, z up), yaw in radians, ``twist`` the body twist ``(omega, v)``
+[rad/s, m/s] and ``twist_dot`` its time derivative at the waypoint. Waypoints without a twist get
+the pass-through twist of :func:`pass_through_twists`; the last waypoint defaults to rest.
+The same keys in TOML use ``[start]`` and ``[[waypoints]]`` tables.
+"""
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from se3gym.envs.units import QUAD_LENGTH_UNIT
+
+#: Lowest waypoint altitude [m]: below it the vehicle would touch the floor.
+MIN_ALTITUDE = 0.15
+#: Longest segment one plan can cover [m]: the generator's training translation radius (3 planning
+#: units) at the quadrotor's planning unit; longer legs must be split into more waypoints.
+MAX_SEGMENT = 3.0 * QUAD_LENGTH_UNIT
+
+
+def _vec(x, n: int, what: str) -> np.ndarray:
+    try:
+        a = np.asarray(x, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be {n} numbers, got {x!r}") from None
+    if a.shape != (n,):
+        raise ValueError(f"{what} must be {n} numbers, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{what} contains NaN or Inf: {a.tolist()}")
+    return a
+
+
+def yaw_pose(position: np.ndarray, yaw: float) -> np.ndarray:
+    """(4, 4) world pose with the body rotated by ``yaw`` about world z, at ``position`` [m]."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    g = np.eye(4)
+    g[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+    g[:3, 3] = position
+    return g
+
+
+@dataclass(frozen=True)
+class Course:
+    """A start state and K waypoints.
+
+    Attributes:
+        start_position: (3,) [m]; start_yaw [rad]. The vehicle starts at rest there.
+        positions: (K, 3) waypoint positions [m]; yaws: (K,) headings [rad].
+        twists: (K, 6) body twists at the waypoints [rad/s, m/s], NaN rows where not given.
+        twist_dots: (K, 6) their derivatives [rad/s^2, m/s^2], NaN rows where not given.
+    """
+
+    start_position: np.ndarray
+    start_yaw: float
+    positions: np.ndarray
+    yaws: np.ndarray
+    twists: np.ndarray
+    twist_dots: np.ndarray
+
+    def __post_init__(self) -> None:
+        K = self.positions.shape[0] if self.positions.ndim == 2 else 0
+        if K < 1 or self.positions.shape != (K, 3):
+            raise ValueError(f"a course needs waypoints of shape (K, 3) with K >= 1, got {self.positions.shape}")
+        if self.yaws.shape != (K,) or self.twists.shape != (K, 6) or self.twist_dots.shape != (K, 6):
+            raise ValueError("yaws, twists and twist_dots must have shapes (K,), (K, 6), (K, 6)")
+        pts = np.vstack([self.start_position[None], self.positions])
+        if not np.all(np.isfinite(pts)) or not np.all(np.isfinite(self.yaws)):
+            raise ValueError("course positions and yaws must be finite")
+        low = np.nonzero(pts[:, 2] < MIN_ALTITUDE)[0]
+        if low.size:
+            i = int(low[0])
+            where = "the start" if i == 0 else f"waypoint {i}"
+            raise ValueError(f"{where} is unreachable: altitude {pts[i, 2]:.3f} m is below {MIN_ALTITUDE} m")
+        legs = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        far = np.nonzero(legs > MAX_SEGMENT)[0]
+        if far.size:
+            i = int(far[0])
+            raise ValueError(
+                f"waypoint {i + 1} is unreachable in one segment: {legs[i]:.3f} m from the previous point, "
+                f"more than {MAX_SEGMENT} m; add intermediate waypoints")
+        if np.any(legs < 1e-3):
+            i = int(np.nonzero(legs < 1e-3)[0][0])
+            raise ValueError(f"waypoint {i + 1} coincides with the previous point")
+
+    @property
+    def K(self) -> int:
+        return int(self.positions.shape[0])
+
+    def poses(self) -> np.ndarray:
+        """(K, 4, 4) waypoint poses in the world frame."""
+        return np.stack([yaw_pose(p, y) for p, y in zip(self.positions, self.yaws)])
+
+    def start_pose(self) -> np.ndarray:
+        return yaw_pose(self.start_position, self.start_yaw)
+
+    def to_dict(self) -> dict:
+        wps = []
+        for k in range(self.K):
+            d = {"position": self.positions[k].tolist(), "yaw": float(self.yaws[k])}
+            if np.all(np.isfinite(self.twists[k])):
+                d["twist"] = self.twists[k].tolist()
+            if np.all(np.isfinite(self.twist_dots[k])):
+                d["twist_dot"] = self.twist_dots[k].tolist()
+            wps.append(d)
+        return {"start": {"position": self.start_position.tolist(), "yaw": self.start_yaw}, "waypoints": wps}
+
+    @staticmethod
+    def from_dict(d: object, source: str = "course") -> "Course":
+        if not isinstance(d, dict) or not isinstance(d.get("waypoints"), list) or not d["waypoints"]:
+            raise ValueError(f"{source}: needs a non-empty list 'waypoints'")
+        start = d.get("start", {"position": [0.0, 0.0, 1.0], "yaw": 0.0})
+        if not isinstance(start, dict) or "position" not in start:
+            raise ValueError(f"{source}: 'start' must be a table with a 'position'")
+        pos, yaw, tw, twd = [], [], [], []
+        for k, w in enumerate(d["waypoints"]):
+            if not isinstance(w, dict) or "position" not in w:
+                raise ValueError(f"{source}: waypoint {k + 1} must be a table with a 'position'")
+            unknown = set(w) - {"position", "yaw", "twist", "twist_dot"}
+            if unknown:
+                raise ValueError(f"{source}: waypoint {k + 1} has unknown keys {sorted(unknown)}")
+            pos.append(_vec(w["position"], 3, f"{source}: waypoint {k + 1} position"))
+            yaw.append(float(_vec([w.get("yaw", 0.0)], 1, f"{source}: waypoint {k + 1} yaw")[0]))
+            tw.append(_vec(w["twist"], 6, f"{source}: waypoint {k + 1} twist") if "twist" in w else np.full(6, np.nan))
+            twd.append(_vec(w["twist_dot"], 6, f"{source}: waypoint {k + 1} twist_dot")
+                       if "twist_dot" in w else np.full(6, np.nan))
+        return Course(
+            start_position=_vec(start["position"], 3, f"{source}: start position"),
+            start_yaw=float(_vec([start.get("yaw", 0.0)], 1, f"{source}: start yaw")[0]),
+            positions=np.stack(pos), yaws=np.array(yaw), twists=np.stack(tw), twist_dots=np.stack(twd),
+        )
+
+
+def load_course(path: str | Path) -> Course:
+    """Read a course file (``.json`` or ``.toml``); errors name the file and what is wrong."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"course file not found: {p}")
+    text = p.read_text()
+    try:
+        d = tomllib.loads(text) if p.suffix.lower() == ".toml" else json.loads(text)
+    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ValueError(f"{p}: not valid {'TOML' if p.suffix.lower() == '.toml' else 'JSON'}: {exc}") from None
+    return Course.from_dict(d, source=str(p))
+
+
+def random_course(K: int = 4, seed: int = 0, *, start=(0.0, 0.0, 1.0), leg=(0.35, 0.6),
+                  altitude=(0.6, 1.4), max_turn: float = math.pi / 2) -> Course:
+    """A seeded random course of ``K`` waypoints.
+
+    Each leg has a length uniform in ``leg`` [m] in a random direction (elevation within ±30°),
+    kept inside ``altitude`` [m]; the heading turns by a uniform angle in ``±max_turn`` [rad] per leg.
+    """
+    if not isinstance(K, int) or K < 1:
+        raise ValueError(f"K must be an int >= 1, got {K!r}")
+    rng = np.random.default_rng(seed)
+    p = np.asarray(start, dtype=float)
+    yaw = 0.0
+    pos, yaws = [], []
+    for _ in range(K):
+        length = rng.uniform(*leg)
+        az, el = rng.uniform(-math.pi, math.pi), rng.uniform(-math.pi / 6, math.pi / 6)
+        d = length * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+        if not altitude[0] <= p[2] + d[2] <= altitude[1]:
+            d[2] = -d[2]
+        p = p + d
+        yaw += rng.uniform(-max_turn, max_turn)
+        pos.append(p.copy())
+        yaws.append(yaw)
+    nan = np.full((K, 6), np.nan)
+    return Course(start_position=np.asarray(start, dtype=float), start_yaw=0.0, positions=np.stack(pos),
+                  yaws=np.array(yaws), twists=nan, twist_dots=nan.copy())
+
+
+def pass_through_twists(course: Course, speed: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
+    """Boundary twists at the waypoints: given ones where the course has them; elsewhere, at an
+    intermediate waypoint, a body velocity of ``speed`` [m/s] along the chord from the previous to the
+    next point (Catmull–Rom direction), no rotation and no acceleration; rest at the last waypoint.
+
+    Returns:
+        (K, 6) twists and (K, 6) twist derivatives, body frame, SI.
+    """
+    pts = np.vstack([course.start_position[None], course.positions])
+    xi = np.zeros((course.K, 6))
+    dxi = np.zeros((course.K, 6))
+    for k in range(course.K):
+        if k < course.K - 1:
+            chord = pts[k + 2] - pts[k]
+            v_world = speed * chord / max(np.linalg.norm(chord), 1e-9)
+            R = yaw_pose(pts[k + 1], course.yaws[k])[:3, :3]
+            xi[k, 3:] = R.T @ v_world
+        if np.all(np.isfinite(course.twists[k])):
+            xi[k] = course.twists[k]
+        if np.all(np.isfinite(course.twist_dots[k])):
+            dxi[k] = course.twist_dots[k]
+    return xi, dxi

@@ -1,0 +1,174 @@
+"""``se3gym fly``: plan a waypoint course with the generator and fly it in MuJoCo.
+
+By default: a seeded random course of 4 waypoints, planned segment by segment with the shipped
+generator (``assets/generator.pt``) plus exact-pose refinement, flown by the geometric SE(3)
+controller on the Crazyflie-class model, recorded to ``flight.rrd``; a summary table, and with
+``--json`` a last line of JSON.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+#: A waypoint counts as reached when the flown path comes this close [m].
+REACH_TOLERANCE = 0.05
+
+
+def build_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--course", type=Path, help="course file (.json or .toml); default: a random course")
+    p.add_argument("--waypoints", type=int, default=4, help="waypoints of the random course (default 4)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random course and replanning (default 0)")
+    p.add_argument("--checkpoint", default="pretrained",
+                   help="generator checkpoint: 'pretrained' (assets/generator.pt), 'stage1', 'stage2' or a path")
+    p.add_argument("--replan", type=float, nargs="?", const=0.3, default=None, metavar="FRACTION",
+                   help="replan at this fraction of every segment towards a moved goal (default 0.3 if given)")
+    p.add_argument("--wind", type=float, nargs=3, default=None, metavar=("FX", "FY", "FZ"),
+                   help="constant wind force on the vehicle [N], world frame")
+    p.add_argument("--no-refine", action="store_true", help="fly the raw network plans (no exact-pose refinement)")
+    p.add_argument("--rrd", type=Path, default=Path("flight.rrd"), help="Rerun recording to write (default flight.rrd)")
+    p.add_argument("--no-rrd", action="store_true", help="do not write a recording")
+    p.add_argument("--png", type=Path, default=None, help="also save a picture of the flight (matplotlib PNG)")
+    p.add_argument("--spawn", action="store_true", help="open the Rerun viewer on the recording")
+    p.add_argument("--json", action="store_true", help="print a last line of JSON")
+
+
+def load_generator(name: str):
+    """The generator for ``--checkpoint``: a shipped name or a checkpoint path."""
+    from se3gym.generator import Generator
+    from se3gym.paths import ASSETS
+
+    shipped = {"pretrained": "generator.pt", "stage1": "generator_quad_stage1.pt", "stage2": "generator_quad_stage2.pt"}
+    path = ASSETS / shipped[name] if name in shipped else Path(name)
+    if not path.is_file():
+        raise FileNotFoundError(f"generator checkpoint not found: {path}")
+    return Generator.load(path)
+
+
+def waypoints_reached(position: np.ndarray, goals: np.ndarray, tol: float = REACH_TOLERANCE) -> int:
+    """How many goals (in order) the flown ``position`` (N, 3) passed within ``tol`` [m]."""
+    i = 0
+    for k, g in enumerate(goals):
+        d = np.linalg.norm(position[i:] - g[:3, 3], axis=1)
+        hit = np.nonzero(d <= tol)[0]
+        if hit.size == 0:
+            return k
+        i += int(hit[0])
+    return len(goals)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    import quad_sim
+    from se3gym.envs.course import load_course, random_course
+    from se3gym.envs.synthesis import plan_course
+    from se3gym.envs.units import PlanningUnits
+
+    torch.set_num_threads(1)
+    course = load_course(args.course) if args.course else random_course(args.waypoints, seed=args.seed)
+    gen = load_generator(args.checkpoint)
+    gen.eval()
+    quad = quad_sim.Quadrotor.crazyflie()
+    units = PlanningUnits()
+    W = units.metric(quad.params.mass, quad.params.inertia)
+    refine = not args.no_refine
+
+    def planner(bd, W_):
+        return gen.plan(bd, W_, refine=refine)
+
+    t0 = time.perf_counter()
+    plan = plan_course(course, planner, W, units, replan_fraction=args.replan, seed=args.seed)
+    plan_s = time.perf_counter() - t0
+    ref = plan.reference(dt=0.01)
+    disturbance = quad_sim.Disturbance(wind_force=tuple(args.wind)) if args.wind else None
+    t1 = time.perf_counter()
+    log = quad_sim.fly(ref, quad, disturbance=disturbance)
+    fly_s = time.perf_counter() - t1
+    reached = waypoints_reached(log.position, plan.goals)
+    rrd = None
+    if not args.no_rrd:
+        rrd = str(log.to_rerun(args.rrd, waypoints=plan.goals[:, :3, 3]))
+    summary = {
+        "waypoints": course.K,
+        "waypoints_reached": reached,
+        "rms_tracking_error": float(log.rms_position_error),
+        "max_tracking_error": float(log.max_position_error),
+        "total_time": float(plan.total_time),
+        "flown_time": float(log.duration),
+        "plan_ms_per_segment": plan.plan_ms_per_segment(),
+        "segments": len(plan.segments),
+        "plan_terminal_error_max": float(plan.terminal_errors().max()),
+        "crashed": bool(log.crashed),
+        "crash_reason": log.crash_reason,
+        "saturation_share": float(log.saturation_share),
+        "checkpoint": args.checkpoint,
+        "refine": refine,
+        "replan": args.replan,
+        "seed": args.seed,
+        "rrd": rrd,
+        "wall_s": {"plan": plan_s, "fly": fly_s},
+    }
+    if args.png:
+        summary["png"] = str(plot_flight(log, plan.goals, args.png))
+    _print_table(summary)
+    if args.spawn and rrd:
+        import subprocess
+
+        subprocess.Popen([sys.executable, "-m", "rerun", rrd])  # the viewer shipped with rerun-sdk
+    if args.json:
+        print(json.dumps(summary))
+    return 1 if log.crashed else 0
+
+
+def _print_table(s: dict) -> None:
+    rows = [
+        ("waypoints reached", f"{s['waypoints_reached']} / {s['waypoints']}"),
+        ("tracking error RMS / max", f"{1e3 * s['rms_tracking_error']:.1f} mm / {1e3 * s['max_tracking_error']:.1f} mm"),
+        ("course time", f"{s['total_time']:.2f} s ({s['segments']} segments)"),
+        ("planning time per segment", f"{s['plan_ms_per_segment']:.1f} ms"),
+        ("plan terminal error (max)", f"{s['plan_terminal_error_max']:.2e} m"),
+        ("thrust saturation", f"{100 * s['saturation_share']:.1f} % of steps"),
+        ("crashed", f"yes: {s['crash_reason']}" if s["crashed"] else "no"),
+        ("recording", s["rrd"] or "-"),
+    ]
+    w = max(len(r[0]) for r in rows)
+    print(f"se3gym fly — checkpoint {s['checkpoint']}, seed {s['seed']}"
+          + (f", replanning at {s['replan']:.2f}" if s["replan"] else ""))
+    for k, v in rows:
+        print(f"  {k:<{w}}  {v}")
+    if s["rrd"]:
+        print(f"  watch it: rerun {s['rrd']}")
+
+
+def plot_flight(log, goals: np.ndarray, path: Path) -> Path:
+    """Save a picture of a flight: the path in 3D with the waypoints, and the tracking error."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(10, 4.2))
+    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    ref = log.ref_position
+    ax.plot(*ref.T, "--", color="0.5", lw=1, label="plan")
+    ax.plot(*log.position.T, color="tab:blue", lw=1.5, label="flown")
+    ax.scatter(*goals[:, :3, 3].T, color="tab:red", s=30, label="waypoints")
+    ax.scatter(*log.position[0], color="k", s=20, label="start")
+    ax.set_xlabel("x [m]"), ax.set_ylabel("y [m]"), ax.set_zlabel("z [m]")
+    ax.legend(loc="upper left", fontsize=8)
+    ax2 = fig.add_subplot(1, 2, 2)
+    ax2.plot(log.t, 1e3 * log.position_error_norm, color="tab:blue")
+    ax2.set_xlabel("time [s]"), ax2.set_ylabel("position error [mm]")
+    ax2.set_title(f"RMS {1e3 * log.rms_position_error:.2f} mm, max {1e3 * log.max_position_error:.2f} mm")
+    ax2.grid(alpha=0.3)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,104 @@
+"""The main job as a user runs it: the installed ``se3gym`` console script."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from se3gym.fly_cli import waypoints_reached
+
+SCRIPT = Path(sys.executable).parent / "se3gym"
+
+
+def _run(*args, cwd):
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    return subprocess.run([str(SCRIPT), *args], cwd=cwd, capture_output=True, text=True, timeout=300, env=env)
+
+
+def _chunks(path):
+    from rerun.chunk import RrdReader
+
+    counts = {}
+    for c in RrdReader(str(path)).stream().to_chunks():
+        counts[c.entity_path] = counts.get(c.entity_path, 0) + c.num_rows
+    return counts
+
+
+@pytest.fixture(scope="module")
+def untrained_checkpoint(tmp_path_factory):
+    import torch
+
+    from se3gym.generator import Generator
+
+    torch.manual_seed(0)
+    p = tmp_path_factory.mktemp("ckpt") / "untrained.pt"
+    Generator().save(p)
+    return p
+
+
+def test_help_lists_fly():
+    out = subprocess.run([str(SCRIPT), "--help"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "fly" in out.stdout
+    out = subprocess.run([str(SCRIPT), "fly", "--help"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "--replan" in out.stdout and "--course" in out.stdout
+
+
+def test_fly_on_shipped_defaults(tmp_path):
+    """``se3gym fly --json`` with the shipped generator: all waypoints, no crash, a readable .rrd."""
+    out = _run("fly", "--json", "--rrd", str(tmp_path / "flight.rrd"), cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    for key in ("waypoints_reached", "rms_tracking_error", "max_tracking_error", "total_time",
+                "plan_ms_per_segment", "crashed"):
+        assert key in res
+    assert res["waypoints_reached"] == res["waypoints"] == 4
+    assert not res["crashed"]
+    assert 0 < res["rms_tracking_error"] <= res["max_tracking_error"] < 0.05
+    assert res["total_time"] > 0 and res["plan_ms_per_segment"] > 0
+    counts = _chunks(tmp_path / "flight.rrd")
+    assert any("body" in e for e in counts) and sum(counts.values()) > 100
+
+
+def test_fly_with_replanning_wind_and_png(tmp_path, untrained_checkpoint):
+    out = _run("fly", "--json", "--checkpoint", str(untrained_checkpoint), "--replan", "--wind", "0.01", "0", "0",
+               "--waypoints", "3", "--seed", "5", "--rrd", str(tmp_path / "r.rrd"), "--png", str(tmp_path / "f.png"),
+               cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["segments"] == 6 and res["replan"] == pytest.approx(0.3)
+    assert res["waypoints_reached"] == 3 and not res["crashed"]
+    assert (tmp_path / "f.png").stat().st_size > 10_000
+    assert (tmp_path / "r.rrd").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize(
+    "course, msg",
+    [
+        ("{oops", "not valid JSON"),
+        ('{"waypoints": [{"position": [0.2, 0.0, 0.01]}]}', "unreachable"),
+        ('{"waypoints": [{"position": [5.0, 0.0, 1.0]}]}', "unreachable in one segment"),
+    ],
+)
+def test_bad_course_is_a_clear_error(tmp_path, untrained_checkpoint, course, msg):
+    (tmp_path / "c.json").write_text(course)
+    out = _run("fly", "--course", "c.json", "--checkpoint", str(untrained_checkpoint), "--no-rrd", cwd=tmp_path)
+    assert out.returncode == 2
+    assert msg in out.stderr and "Traceback" not in out.stderr
+
+
+def test_missing_checkpoint_is_a_clear_error(tmp_path):
+    out = _run("fly", "--checkpoint", str(tmp_path / "none.pt"), "--no-rrd", cwd=tmp_path)
+    assert out.returncode == 2
+    assert "checkpoint not found" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_waypoints_reached_counts_in_order():
+    goals = np.tile(np.eye(4), (3, 1, 1))
+    goals[:, :3, 3] = [[1, 0, 0], [2, 0, 0], [3, 0, 0]]
+    path = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [2.5, 0, 0]], dtype=float)
+    assert waypoints_reached(path, goals) == 2
+    skip_first = np.array([[2, 0, 0], [3, 0, 0], [1, 0, 0]], dtype=float)
+    assert waypoints_reached(skip_first, goals) == 1  # 2 and 3 before 1 do not count
