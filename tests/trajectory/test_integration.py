@@ -1,0 +1,86 @@
+"""Pose integration: Magnus-4 convergence order, Euler product, consistency of poses/end_pose."""
+import math
+
+import pytest
+import torch
+
+from se3gym.geometry import se3
+from se3gym.trajectory import TwistPolynomial, integrate
+
+F64 = torch.float64
+
+
+def _err(g, ref):
+    return se3.log(se3.inverse(ref) @ g, check=False).norm(dim=-1)
+
+
+def _poly(gen, batch=(3,)):
+    a = torch.randn(batch + (6, 6), generator=gen, dtype=F64)
+    return TwistPolynomial.from_normalized(a, torch.tensor([0.7, 1.3, 2.0], dtype=F64)[: batch[0]])
+
+
+def test_magnus4_is_fourth_order_and_beats_euler(gen):
+    poly = _poly(gen)
+    ref = poly.end_pose(4096)
+    steps = [8, 16, 32, 64]
+    em = torch.stack([_err(poly.end_pose(n), ref) for n in steps])     # (4, 3)
+    ee = torch.stack([_err(poly.end_pose(n, "euler"), ref) for n in steps])
+    rm = em[:-1] / em[1:]
+    re = ee[:-1] / ee[1:]
+    assert float(rm[-1].min()) > 14.0 and float(rm[-1].max()) < 18.0, rm
+    assert float(re[-1].min()) > 1.8 and float(re[-1].max()) < 2.2, re
+    assert bool((em < ee).all())
+    # the textbook bracket sign [xi_2, xi_1] (for Y' = A Y) is only second order here
+    def wrong(n):
+        k = torch.arange(n, dtype=F64)
+        c = math.sqrt(3) / 6
+        x1 = poly.twist(tau=(k + 0.5 - c) / n)
+        x2 = poly.twist(tau=(k + 0.5 + c) / n)
+        h = (poly.T / n)[:, None, None]
+        from se3gym.geometry import bracket
+        om = 0.5 * h * (x1 + x2) + math.sqrt(3) / 12 * h * h * bracket(x2, x1)
+        return integrate.product(se3.exp(om))
+    ew = torch.stack([_err(wrong(n), ref) for n in (32, 64)])
+    assert float((ew[0] / ew[1]).max()) < 6.0
+
+
+def test_constant_twist_is_exact(gen):
+    xi = torch.randn(6, generator=gen, dtype=F64)
+    poly = TwistPolynomial.from_normalized(xi[:, None], 1.7)
+    want = se3.exp(1.7 * xi)
+    for method in ("euler", "magnus4"):
+        torch.testing.assert_close(poly.end_pose(5, method), want, rtol=1e-12, atol=1e-12)
+        g = poly.poses(5, method)
+        torch.testing.assert_close(g[3], se3.exp(1.7 * 3 / 5 * xi), rtol=1e-12, atol=1e-12)
+
+
+def test_poses_and_end_pose_agree_and_start_at_g0(gen, dtype):
+    poly = _poly(gen).to(dtype)
+    g0 = se3.exp(torch.randn(3, 6, generator=gen, dtype=dtype))
+    for method in ("euler", "magnus4"):
+        g = poly.poses(13, method)  # odd number of steps exercises the tree product's carry
+        assert g.shape == (3, 14, 4, 4)
+        torch.testing.assert_close(g[:, 0], torch.eye(4, dtype=dtype).expand(3, 4, 4))
+        tol = 1e-4 if dtype == torch.float32 else 1e-12
+        torch.testing.assert_close(g[:, -1], poly.end_pose(13, method), rtol=tol, atol=tol)
+        gg = poly.poses(13, method, g0=g0)
+        torch.testing.assert_close(gg, g0[:, None] @ g, rtol=tol, atol=tol)
+        torch.testing.assert_close(poly.end_pose(13, method, g0=g0), g0 @ g[:, -1], rtol=tol, atol=tol)
+        assert bool(se3.is_pose(g).all())
+
+
+def test_increments_and_product_shapes(gen):
+    poly = TwistPolynomial.from_normalized(torch.randn(2, 4, 6, 3, generator=gen, dtype=F64), 1.0)
+    assert poly.increments(7).shape == (2, 4, 7, 6)
+    steps = se3.exp(poly.increments(7))
+    loop = steps[..., 0, :, :]
+    for k in range(1, 7):
+        loop = loop @ steps[..., k, :, :]
+    torch.testing.assert_close(integrate.product(steps), loop, rtol=1e-13, atol=1e-13)
+
+
+def test_end_pose_gradients(gen):
+    a = (torch.randn(2, 6, 4, generator=gen, dtype=F64) * 0.5).requires_grad_(True)
+    T = torch.tensor([0.9, 1.5], dtype=F64, requires_grad=True)
+    f = lambda a, T: TwistPolynomial.from_normalized(a, T).end_pose(6)
+    assert torch.autograd.gradcheck(f, (a, T))
