@@ -22,6 +22,8 @@ How we read the paper's architecture (it gives names, not equations, for some pa
 * **Post-trunk residual refinement**: one more pre-norm residual MLP block on the trunk's output.
 * **Heads**: ``c_f`` (``6 x n_out`` numbers, in normalized time ``tau = t/T``) and the raw duration
   ``tau``; their last layers start small so an untrained network proposes gentle trajectories.
+  :class:`se3gym.generator.Generator` adds them to a closed-form prior (the flat guess and the
+  duration hint, :mod:`se3gym.generator.prior`), so the heads learn corrections.
 """
 from __future__ import annotations
 

@@ -1,0 +1,122 @@
+"""``se3gym bench generator``: speed of the trained generator, and its speed-up over the reference.
+
+Times (best of ``--repeats`` after one warm-up, this process, ``--threads`` torch threads):
+
+- batch plan + integration: ``gen.plan`` on ``--batch`` problems, then the poses on a
+  ``n_steps``-step Magnus-4 grid (what a user needs to fly the plan);
+- single plan: ``gen.plan`` on one problem (batch 1);
+- refinement: the extra time of ``refine=True`` for the batch, and for one problem;
+- the reference optimizer (:func:`se3gym.solvers.optimize`, free T) on ``--n-ref`` problems, one at
+  a time; speed-up = reference seconds per problem / generator seconds per problem (batched and
+  single).
+
+Problems come from the sampler (seed ``--seed``, all families and phases, the stored splits'
+distribution) unless ``--data DIR`` names a dataset folder (its test split is used). Writes
+``generator.json`` and ``generator.md`` under ``--out``.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from se3gym.bench.common import RESULTS_DIR, machine_info, markdown_table, write_results
+
+
+def build_parser(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", type=Path, default=None, help="generator checkpoint (default: the shipped one)")
+    parser.add_argument("--data", type=Path, default=None, help="dataset folder; its test split is used")
+    parser.add_argument("--batch", type=int, default=512, help="batch size of the batched timings")
+    parser.add_argument("--repeats", type=int, default=5, help="timing repeats (best counts)")
+    parser.add_argument("--n-ref", type=int, default=3, help="problems solved by the reference optimizer (0: skip)")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=RESULTS_DIR, help="output folder (default docs/results)")
+
+
+def _best(fn, repeats: int) -> float:
+    fn()  # warm-up
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def problems(args, n: int):
+    import torch
+
+    from se3gym.generator.data import FAMILIES, PHASES
+    from se3gym.generator.train import draw
+
+    if args.data is not None:
+        from se3gym.generator.data_io import load_dataset
+
+        ps = load_dataset(args.data, "test")
+        g = torch.Generator().manual_seed(args.seed)
+        return ps[torch.randperm(len(ps), generator=g)[:n]]
+    from se3gym.generator.data import DataConfig
+
+    cells = [(f, p) for f in FAMILIES for p in PHASES]
+    return draw(cells, n, DataConfig(), args.seed, torch.float32)
+
+
+def _float32(ps):
+    """The problem set in float32 (the shipped model's dtype; stored splits are float64)."""
+    return type(ps)(**{k: (v.float() if v is not None and v.is_floating_point() else v) for k, v in ps.tensors().items()})
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from se3gym.generator import Generator
+
+    for name in ("batch", "repeats", "threads"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.n_ref < 0:
+        raise ValueError(f"--n-ref must be >= 0, got {args.n_ref}")
+    torch.set_num_threads(args.threads)
+    gen = Generator.pretrained() if args.checkpoint is None else Generator.load(args.checkpoint)
+    ps = _float32(problems(args, args.batch))
+    bd, W = ps.boundary(), ps.W
+    one_bd, one_W = ps[:1].boundary(), ps.W[:1]
+    n_steps = gen.cfg.n_steps
+
+    def batch_plan():
+        poly = gen.plan(bd, W, warn=False)
+        poly.poses(n_steps)
+
+    t_batch = _best(batch_plan, args.repeats)
+    t_batch_refine = _best(lambda: gen.plan(bd, W, refine=True, warn=False).poses(n_steps), args.repeats)
+    t_single = _best(lambda: gen.plan(one_bd, one_W, warn=False), args.repeats)
+    t_single_refine = _best(lambda: gen.plan(one_bd, one_W, refine=True, warn=False), args.repeats)
+    _, info = gen.plan(bd, W, refine=True, return_info=True, warn=False)
+    result = {
+        "machine": machine_info(), "checkpoint": str(args.checkpoint or "assets/generator.pt"),
+        "batch": args.batch, "n_steps": n_steps,
+        "batch_plan_integrate_ms": 1e3 * t_batch,
+        "batch_refine_extra_ms": 1e3 * (t_batch_refine - t_batch),
+        "single_plan_ms": 1e3 * t_single,
+        "single_refine_extra_ms": 1e3 * (t_single_refine - t_single),
+        "refine_iterations_max": info.max_iterations,
+        "refine_iterations_mean": float(info.iterations.double().mean()),
+        "raw_pose_error_mean": float(info.raw_pose_error.mean()),
+        "refined_pose_error_max": float(info.pose_error.max()),
+    }
+    if args.n_ref:
+        from se3gym.generator.evaluate import reference
+
+        ref = reference(problems(args, args.n_ref))
+        t_ref = float(ref["time_s"].mean())
+        result.update(reference_s_per_problem=t_ref, reference_success=float(ref["success"].mean()),
+                      speedup_batched=t_ref / (t_batch / args.batch), speedup_single=t_ref / t_single)
+    rows = [[k, v] for k, v in result.items() if k != "machine"]
+    md = "# Generator speed\n\n" + markdown_table(["figure", "value"], rows) + "\n\n" + (
+        f"Machine: {result['machine']['cpu']}, {result['machine']['cpu_count']} CPUs, torch "
+        f"{result['machine']['torch']}, {args.threads} threads. Best of {args.repeats} after a warm-up.")
+    print(md)
+    j, m = write_results(args.out, "generator", result, md)
+    print(f"wrote {j} and {m}")
+    return 0

@@ -1,0 +1,113 @@
+"""Generator checkpoints: one file format for training snapshots and the shipped model.
+
+A checkpoint is ``torch.save`` of a plain dict (loads with ``torch.load(..., weights_only=True)``)::
+
+    format      "se3gym-generator"
+    version     FORMAT_VERSION
+    generator   GeneratorConfig.to_dict()
+    state_dict  float32 tensors of Generator.state_dict()
+    meta        str/int/float/list/dict only: data version, metrics, training config, ...
+    (training snapshots add "optimizer", "multipliers", "step", "elapsed_s")
+
+Writes are atomic (temporary file in the same folder, fsync, ``os.replace``). Loading checks the file
+exists, unpickles (weights-only), and checks format, version, config, keys and shapes; every failure
+is a ``ValueError`` (``FileNotFoundError`` for a missing file) naming the file and what is wrong.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+from se3gym.generator.model import Generator, GeneratorConfig
+
+FORMAT = "se3gym-generator"
+FORMAT_VERSION = 1
+
+
+def atomic_save(obj: object, path: str | Path) -> Path:
+    """``torch.save(obj)`` to ``path`` atomically (readers never see half a file)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def payload(gen: Generator, meta: dict | None = None) -> dict:
+    """The checkpoint dict of ``gen`` (float32 weights, on the CPU)."""
+    sd = {k: v.detach().to("cpu", torch.float32).clone() for k, v in gen.state_dict().items()}
+    return {"format": FORMAT, "version": FORMAT_VERSION, "generator": gen.cfg.to_dict(),
+            "state_dict": sd, "meta": dict(meta or {})}
+
+
+def save(gen: Generator, path: str | Path, meta: dict | None = None) -> Path:
+    """Write the model-only checkpoint of ``gen`` to ``path`` (atomic)."""
+    return atomic_save(payload(gen, meta), path)
+
+
+def read(path: str | Path) -> dict:
+    """Load and validate the checkpoint dict at ``path`` (no model built)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"generator checkpoint not found: {path}")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated zip, foreign pickle, ...: torch raises several types
+        raise ValueError(f"generator checkpoint {path} is corrupt or not a torch file "
+                         f"({type(exc).__name__}: {exc})") from exc
+    if not isinstance(obj, dict):
+        raise ValueError(f"generator checkpoint {path} holds a {type(obj).__name__}, expected a dict")
+    if obj.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a generator checkpoint (format {obj.get('format')!r}, "
+                         f"expected {FORMAT!r})")
+    if obj.get("version") != FORMAT_VERSION:
+        raise ValueError(f"generator checkpoint {path} has version {obj.get('version')!r}; this "
+                         f"se3gym reads version {FORMAT_VERSION}: retrain or export it again")
+    for key in ("generator", "state_dict"):
+        if not isinstance(obj.get(key), dict):
+            raise ValueError(f"generator checkpoint {path} lacks {key!r}")
+    return obj
+
+
+def build(obj: dict, path: str | Path = "<checkpoint>") -> Generator:
+    """A :class:`Generator` from a validated checkpoint dict, weights loaded and checked."""
+    try:
+        cfg = GeneratorConfig.from_dict(obj["generator"])
+    except (TypeError, ValueError, KeyError) as exc:
+        raise ValueError(f"generator checkpoint {path} has a config this code cannot build: {exc}") from exc
+    gen = Generator(cfg)
+    want = gen.state_dict()
+    have = obj["state_dict"]
+    missing = sorted(set(want) - set(have))
+    unexpected = sorted(set(have) - set(want))
+    if missing or unexpected:
+        raise ValueError(f"generator checkpoint {path} does not match the code: missing keys "
+                         f"{missing[:8]}{'...' if len(missing) > 8 else ''}, unexpected keys "
+                         f"{unexpected[:8]}{'...' if len(unexpected) > 8 else ''}")
+    bad = [f"{k}: file {tuple(have[k].shape)} vs code {tuple(v.shape)}" for k, v in want.items()
+           if not isinstance(have[k], torch.Tensor) or have[k].shape != v.shape]
+    if bad:
+        raise ValueError(f"generator checkpoint {path} has wrong shapes: " + "; ".join(bad[:8]))
+    gen.load_state_dict({k: v.to(want[k].dtype) for k, v in have.items()})
+    gen.eval()
+    return gen
+
+
+def load(path: str | Path) -> Generator:
+    """Load a generator checkpoint (model-only or training snapshot) from ``path``."""
+    obj = read(path)
+    gen = build(obj, path)
+    gen.meta = dict(obj.get("meta", {}))
+    return gen

@@ -1,0 +1,27 @@
+import argparse
+import json
+
+import torch
+
+from se3gym.bench import generator as bench
+from se3gym.generator.train import RunConfig, train
+from se3gym.paths import ASSETS
+
+
+def test_bench_runs_on_a_tiny_checkpoint(tmp_path):
+    import dataclasses
+
+    run = RunConfig.from_toml(ASSETS / "configs" / "tiny.toml")
+    run = dataclasses.replace(run, train=dataclasses.replace(run.train, out_dir=str(tmp_path / "run"), steps=2,
+                                                             export=str(tmp_path / "gen.pt")))
+    train(run, resume=False, log=lambda m: None)
+    p = argparse.ArgumentParser()
+    bench.build_parser(p)
+    args = p.parse_args(["--checkpoint", str(tmp_path / "gen.pt"), "--batch", "8", "--repeats", "1",
+                         "--n-ref", "0", "--threads", "1", "--out", str(tmp_path)])
+    assert bench.run(args) == 0
+    res = json.loads((tmp_path / "generator.json").read_text())
+    for key in ("batch_plan_integrate_ms", "single_plan_ms", "batch_refine_extra_ms", "refine_iterations_max"):
+        assert key in res and res[key] == res[key]  # present, not NaN
+    assert res["refined_pose_error_max"] <= 1e-10
+    assert (tmp_path / "generator.md").read_text().startswith("# Generator speed")

@@ -1,0 +1,82 @@
+import warnings
+
+import pytest
+import torch
+
+from se3gym.generator import OutOfDistributionWarning
+from se3gym.geometry import metrics
+from se3gym.trajectory import Boundary
+
+from _gen_helpers import problems, tiny_model
+
+
+@pytest.fixture(scope="module")
+def model():
+    return tiny_model(perturb=0.02)
+
+
+@pytest.mark.parametrize("shape", [(), (1,), (3,), (2, 3)])
+def test_batch_shapes(model, shape):
+    n = max(1, torch.Size(shape).numel())
+    ps = problems("WH", "MM", n)
+    bd = ps.boundary()
+    bd = Boundary(*(getattr(bd, k).reshape(shape + getattr(bd, k).shape[1:]) for k in ("g0", "gT", "xi0", "xiT", "dxi0", "dxiT")))
+    W = ps.W.reshape(shape + (6, 6))
+    poly, info = model.plan(bd, W, return_info=True)
+    assert poly.shape == shape and info.pose_error.shape == shape and info.ood.shape == shape
+    flat = model.plan(ps.boundary(), ps.W)
+    torch.testing.assert_close(poly.normalized.reshape(n, 6, -1), flat.normalized, rtol=1e-6, atol=1e-8)
+
+
+def test_shared_metric_broadcasts(model):
+    ps = problems("W0", "RR", 4)
+    W = ps.W[0]
+    a = model.plan(ps.boundary(), W)
+    b = model.plan(ps.boundary(), W.expand(4, 6, 6))
+    torch.testing.assert_close(a.normalized, b.normalized)
+
+
+def test_in_distribution_is_quiet(model):
+    ps = problems("WCB", "RM", 8, seed=5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", OutOfDistributionWarning)
+        _, info = model.plan(ps.boundary(), ps.W, return_info=True)
+    assert not bool(info.ood.any())
+
+
+def test_far_goal_and_fast_boundary_are_flagged(model):
+    ps = problems("W0", "MM", 4, seed=2)
+    gT = ps.g.clone()
+    gT[1, :3, 3] = torch.tensor([40.0, 0.0, 0.0], dtype=gT.dtype)  # far beyond the 3 m training ball
+    xi0 = ps.xi0.clone()
+    xi0[2, 3:] = torch.tensor([9.0, 0.0, 0.0], dtype=xi0.dtype)  # beyond v_max
+    bd = Boundary(ps.boundary().g0, gT, xi0, ps.xiT, ps.dxi0, ps.dxiT)
+    with pytest.warns(OutOfDistributionWarning, match="2 of 4"):
+        poly, info = model.plan(bd, ps.W, return_info=True)
+    assert info.ood.tolist() == [False, True, True, False]
+    assert bool(info.flags["relative_pose"][1]) and bool(info.flags["boundary_rates"][2])
+    assert bool(torch.isfinite(poly.normalized).all())  # flagged, still planned
+
+
+def test_ill_conditioned_or_rescaled_metric_is_flagged(model):
+    ps = problems("WB", "RR", 3, seed=3)
+    W = ps.W.clone()
+    W[0] = torch.diag(torch.tensor([1e-4, 1.0, 1.0, 1.0, 1.0, 50.0], dtype=W.dtype))
+    W[1] = 1e3 * W[1]  # a metric in other units: the embedding leaves the training range
+    with pytest.warns(OutOfDistributionWarning):
+        _, info = model.plan(ps.boundary(), W, return_info=True)
+    assert bool(info.flags["metric_condition"][0]) and bool(info.flags["metric"][1])
+    assert not bool(info.ood[2])
+
+
+@pytest.mark.parametrize("bad, msg", [
+    (lambda ps: (ps.boundary(), ps.W.float()), "dtype"),
+    (lambda ps: (ps.boundary(), ps.W[:, :5, :5]), r"\(\.\.\., 6, 6\)"),
+    (lambda ps: (ps.boundary(), -ps.W), "positive definite"),
+    (lambda ps: ("not a boundary", ps.W), "Boundary"),
+    (lambda ps: (ps.boundary(), ps.W[:2]), "broadcast"),
+])
+def test_bad_input_raises(model, bad, msg):
+    ps = problems("W0", "RR", 4)
+    with pytest.raises(ValueError, match=msg):
+        model.plan(*bad(ps))
