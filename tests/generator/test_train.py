@@ -1,0 +1,75 @@
+import csv
+import dataclasses
+
+import pytest
+import torch
+
+from se3gym.generator import Generator
+from se3gym.generator.train import RunConfig, TrainConfig, lr_at, stage_at, train
+from se3gym.paths import ASSETS
+
+
+def _tiny(tmp_path, **train_kw):
+    run = RunConfig.from_toml(ASSETS / "configs" / "tiny.toml")
+    return dataclasses.replace(run, train=dataclasses.replace(run.train, out_dir=str(tmp_path), **train_kw))
+
+
+def _params(model):
+    return torch.cat([p.detach().flatten() for p in model.parameters()])
+
+
+def test_interrupted_run_resumes_to_the_same_weights(tmp_path):
+    """Stopped after 3 steps and resumed, a run ends bit-for-bit where an uninterrupted one does:
+    data are seeded per step, the snapshot carries optimizer state and multipliers."""
+    _, straight = train(_tiny(tmp_path / "a"), resume=False, log=lambda m: None)
+    train(_tiny(tmp_path / "b", stop_after=3), resume=False, log=lambda m: None)
+    snap = torch.load(tmp_path / "b" / "last.pt", weights_only=True)
+    assert snap["step"] == 3 and "optimizer" in snap and "multipliers" in snap
+    lines = []
+    _, resumed = train(_tiny(tmp_path / "b"), resume=True, log=lines.append)
+    assert any("resumed" in line and "step 3" in line for line in lines)
+    torch.testing.assert_close(_params(resumed), _params(straight), rtol=0, atol=0)
+
+
+def test_checkpoint_and_log_contents(tmp_path):
+    export = tmp_path / "gen.pt"
+    metrics, _ = train(_tiny(tmp_path, export=str(export)), resume=False, log=lambda m: None)
+    rows = list(csv.DictReader(open(tmp_path / "log.csv")))
+    assert [int(r["step"]) for r in rows] == [3, 6]
+    for key in ("train_loss", "val_pose", "val_dyn", "val_objective", "lambda_pose", "stage"):
+        assert key in rows[0]
+    model = Generator.load(export)
+    assert model.meta["data"]["version"] >= 1 and model.meta["data"]["fingerprint"]
+    assert model.meta["metrics"]["step"] == 6 and model.meta["run"]["train"]["steps"] == 6
+    assert metrics["val_finite"] == 1.0
+
+
+def test_curriculum_and_schedule():
+    tc = TrainConfig(steps=100, curriculum=[[1, 1, 0.2], [3, 2, 0.3], [5, 3, 0.5]], warmup=10)
+    assert [stage_at(tc, s) for s in (0, 19, 20, 49, 50, 99, 150)] == [(1, 1), (1, 1), (3, 2), (3, 2), (5, 3), (5, 3), (5, 3)]
+    assert lr_at(tc, 0) == pytest.approx(tc.lr / 10) and lr_at(tc, 9) == pytest.approx(tc.lr)
+    assert lr_at(tc, 100) == pytest.approx(tc.lr_min)
+    with pytest.raises(ValueError, match="sum to 1"):
+        TrainConfig(curriculum=[[1, 1, 0.5]])
+    with pytest.raises(ValueError, match="families"):
+        TrainConfig(curriculum=[[6, 1, 1.0]])
+
+
+def test_config_file_errors(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[train]\nsteps = 'many'\n")
+    with pytest.raises(ValueError):
+        RunConfig.from_toml(bad)
+    bad.write_text("[trainer]\n")
+    with pytest.raises(ValueError, match="unknown config sections"):
+        RunConfig.from_toml(bad)
+    with pytest.raises(FileNotFoundError):
+        RunConfig.from_toml(tmp_path / "missing.toml")
+
+
+def test_pretrain_config_is_the_paper_architecture():
+    run = RunConfig.from_toml(ASSETS / "configs" / "pretrain.toml")
+    net = run.generator.network
+    assert (net.width, net.depth, run.train.batch, run.generator.degree) == (384, 4, 512, 12)
+    assert 50 <= run.loss.el_points <= 100
+    assert run.train.curriculum[0][:2] == (1, 1) and run.train.curriculum[-1][:2] == (5, 3)
