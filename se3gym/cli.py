@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("se3gym.bench.cli", "run a benchmark: table on stdout, JSON/Markdown under docs/results/"),
     "data": ("se3gym.data_cli", "generate the boundary-value problem dataset (shards + meta.json)"),
     "train": ("se3gym.generator.train_cli", "train the trajectory generator (curriculum, checkpoints, resume)"),
+    "finetune": ("finetune.cli", "two-stage quadrotor fine-tuning of the generator: 'finetune stage1|stage2|eval'"),
     "rl": ("policies.cli", "residual RL on SE3Waypoints-v0: 'rl train' (PPO/SAC) and 'rl eval' (vs zero residual)"),
 }
 

@@ -1,0 +1,91 @@
+"""``se3gym finetune stage1|stage2|eval``: two-stage quadrotor fine-tuning of the generator.
+
+    se3gym finetune stage1 [--config assets/configs/finetune_stage1.toml] [--init PATH] [--steps N]
+    se3gym finetune stage2 [--config assets/configs/finetune_stage2.toml] [--init PATH] [--anchor PATH]
+    se3gym finetune eval [--pretrained PATH] [--stage1 PATH] [--stage2 PATH] [--problems N]
+
+Training shows a progress bar, writes atomic snapshots ``OUT_DIR/last.pt`` and resumes from them
+(``--no-resume`` starts over); at the end it exports the model-only checkpoint (``export`` in the
+config: ``assets/generator_quad_stage1.pt`` / ``..._stage2.pt``). ``eval`` writes
+``docs/results/finetune.{md,json}``.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+
+from se3gym.paths import ASSETS
+
+
+def build_parser(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="stage", required=True, metavar="{stage1,stage2,eval}")
+    for stage in ("stage1", "stage2"):
+        s = sub.add_parser(stage, help=f"run (or resume) fine-tuning {stage}")
+        s.add_argument("--config", default=str(ASSETS / "configs" / f"finetune_{stage}.toml"),
+                       help="TOML config ([finetune], [loss], [data]" + (", [quad])" if stage == "stage2" else ")"))
+        s.add_argument("--init", help="checkpoint to start from (overrides finetune.init)")
+        if stage == "stage2":
+            s.add_argument("--anchor", help="frozen stage-1 checkpoint of the anchor term (default: the init)")
+        s.add_argument("--steps", type=int, help="override finetune.steps")
+        s.add_argument("--batch", type=int, help="override finetune.batch")
+        s.add_argument("--out-dir", help="override finetune.out_dir (snapshots and log.csv)")
+        s.add_argument("--export", help="override finetune.export (model-only checkpoint at the end)")
+        s.add_argument("--threads", type=int, help="override finetune.threads (torch threads)")
+        s.add_argument("--max-minutes", type=float, help="stop (with a snapshot) after this many minutes")
+        s.add_argument("--no-resume", action="store_true", help="ignore an existing OUT_DIR/last.pt")
+        s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    e = sub.add_parser("eval", help="pretrained vs stage 1 vs stage 2 on held-out problems and flights")
+    e.add_argument("--pretrained", default=str(ASSETS / "generator.pt"))
+    e.add_argument("--stage1", default=str(ASSETS / "generator_quad_stage1.pt"))
+    e.add_argument("--stage2", default=str(ASSETS / "generator_quad_stage2.pt"))
+    e.add_argument("--problems", type=int, default=256, help="held-out problems (default 256)")
+    e.add_argument("--waypoints", type=int, nargs="*", default=[2, 3, 4, 5, 6],
+                   help="one course per entry, with that many waypoints (default 2 3 4 5 6; none: no flights)")
+    e.add_argument("--out-dir", default="docs/results", help="where finetune.{md,json} go")
+    e.add_argument("--json", action="store_true", help="print the payload as a last line of JSON")
+
+
+def _overrides(args: argparse.Namespace) -> dict:
+    out = {}
+    for arg, key in (("init", "init"), ("steps", "steps"), ("batch", "batch"), ("out_dir", "out_dir"),
+                     ("export", "export"), ("max_minutes", "max_minutes"), ("threads", "threads")):
+        v = getattr(args, arg, None)
+        if v is not None:
+            out[key] = v
+    if args.no_progress:
+        out["progress"] = False
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.stage == "eval":
+        from pathlib import Path
+
+        from finetune.evaluate import evaluate_checkpoints
+
+        paths = {k: getattr(args, k) for k in ("pretrained", "stage1", "stage2") if Path(getattr(args, k)).is_file()}
+        if not paths:
+            raise FileNotFoundError(f"none of the checkpoints exists: {args.pretrained}, {args.stage1}, {args.stage2}")
+        payload = evaluate_checkpoints(paths, n_problems=args.problems, waypoints=tuple(args.waypoints),
+                                       out_dir=args.out_dir)
+        print(f"wrote {args.out_dir}/finetune.md and .json")
+        if args.json:
+            print(json.dumps({k: payload[k] for k in ("results", "targets")}, default=float))
+        return 0
+    if args.stage == "stage1":
+        from finetune.stage1 import load_stage1, train_stage1
+
+        cfg = load_stage1(args.config)
+        cfg = dataclasses.replace(cfg, finetune=dataclasses.replace(cfg.finetune, **_overrides(args)))
+        metrics, _ = train_stage1(cfg, resume=not args.no_resume)
+    else:
+        from finetune.stage2 import load_stage2, train_stage2
+
+        cfg = load_stage2(args.config)
+        cfg = dataclasses.replace(cfg, finetune=dataclasses.replace(cfg.finetune, **_overrides(args)))
+        if args.anchor:
+            cfg = dataclasses.replace(cfg, quad=dataclasses.replace(cfg.quad, anchor=args.anchor))
+        metrics, _ = train_stage2(cfg, resume=not args.no_resume)
+    print(json.dumps(metrics, default=float))
+    return 0

@@ -1,0 +1,155 @@
+"""Evaluation of the fine-tuning stages: pretrained vs stage 1 vs stage 2 (project issue 7, item 4).
+
+Two parts, both measured, nothing assumed:
+
+1. **Problems** — held-out quadrotor problems (:func:`finetune.data.sample_quad_problems` with a
+   seed no training step uses), raw network plans (no refinement): mean and max thrust-alignment
+   angle [deg], the violation rate of each quadrotor constraint (share of problems whose penalty is
+   positive at some collocation point; for the alignment, whose mean angle exceeds
+   ``align_tol_deg``), the terminal pose error ``|log(gT^-1 g_hat_T)|_W^2`` and the energy J_3
+   (planning units), the duration.
+2. **Flights** — ``se3gym.envs.course.random_course`` courses of 2..6 waypoints (held-out seeds),
+   planned as ``se3gym fly`` does (``plan_course`` with exact-pose refinement, ``W_quad`` in
+   planning units) and flown in ``quad_sim.fly``: tracking RMS [m], crash rate, thrust-saturation
+   share.
+
+Results go to ``docs/results/finetune.{md,json}`` (``se3gym.bench.common.write_results``).
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from finetune.data import QuadDataConfig, sample_quad_problems
+from finetune.penalties import QUAD_TERMS, QuadLimits
+from finetune.stage2 import stage2_terms
+from se3gym.envs.units import PlanningUnits
+from se3gym.generator.model import Generator
+from se3gym.trajectory import pose_error
+
+#: Seed of the held-out problems (training draws use seeds ``seed * 1000003 + step``; validation 10000019 + seed).
+HELD_OUT_SEED = 777_000_001
+#: Course seeds of the flights (``random_course(K, seed=COURSE_SEED + K)``).
+COURSE_SEED = 90_000
+
+
+@torch.no_grad()
+def problem_metrics(gen: Generator, problems, limits: QuadLimits, units: PlanningUnits,
+                    points: int = 32, align_tol_deg: float = 2.0) -> dict[str, float]:
+    """Metrics of part 1 (module docstring) of ``gen`` on ``problems`` (:class:`QuadProblems`)."""
+    gen.eval()
+    bd, W = problems.boundary(), problems.W
+    plan, _ = gen(bd, W)
+    terms = stage2_terms(plan, problems, limits, units, points)
+    out = {"align_deg_mean": float(terms["align_deg"].mean()), "align_deg_max": float(terms["align_deg"].max()),
+           "violation_rate_align": float((terms["align_deg"] > align_tol_deg).double().mean())}
+    for k in QUAD_TERMS[1:]:
+        out[f"violation_rate_{k}"] = float((terms[k] > 0).double().mean())
+    out["pose_error_mean"] = float(pose_error(plan.end_pose(gen.cfg.n_steps), bd.relative(), W).mean())
+    out["energy_mean"] = float(plan.energy(W, gen.s).mean())
+    out["T_mean"] = float(plan.T.mean())
+    out["finite"] = float(torch.isfinite(plan.normalized).all(-1).all(-1).double().mean())
+    return out
+
+
+def flight_metrics(gen: Generator, waypoints: list[int], quad=None, units: PlanningUnits | None = None,
+                   seed: int = COURSE_SEED) -> dict:
+    """Metrics of part 2 of ``gen``: one course per entry of ``waypoints`` (K waypoints, seed + K + i)."""
+    import quad_sim
+    from se3gym.envs.course import random_course
+    from se3gym.envs.synthesis import plan_course
+
+    quad = quad or quad_sim.Quadrotor.crazyflie()
+    units = units or PlanningUnits()
+    W = units.metric(quad.params.mass, quad.params.inertia)
+    gen.eval()
+    flights = []
+    for i, K in enumerate(waypoints):
+        course = random_course(K, seed=seed + K + 100 * i)
+        plan = plan_course(course, lambda bd, W_: gen.plan(bd, W_, refine=True, warn=False), W, units)
+        log = quad_sim.fly(plan.reference(dt=0.01), quad)
+        flights.append({"waypoints": K, "rms_tracking_error": float(log.rms_position_error),
+                        "max_tracking_error": float(log.max_position_error), "crashed": bool(log.crashed),
+                        "saturation_share": float(log.saturation_share), "total_time": float(plan.total_time)})
+    rms = [f["rms_tracking_error"] for f in flights]
+    return {"courses": len(flights), "rms_tracking_error_mean": float(np.mean(rms)),
+            "rms_tracking_error_max": float(np.max(rms)),
+            "crash_rate": float(np.mean([f["crashed"] for f in flights])),
+            "saturation_share_mean": float(np.mean([f["saturation_share"] for f in flights])),
+            "flights": flights}
+
+
+def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, waypoints=(2, 3, 4, 5, 6),
+                         data: QuadDataConfig | None = None, out_dir: str | Path | None = "docs/results",
+                         limits: QuadLimits | None = None, log=print) -> dict:
+    """Evaluate each checkpoint of ``paths`` (name -> file); write ``finetune.{md,json}`` under
+    ``out_dir`` (None: do not write). Returns the payload."""
+    import quad_sim
+    from se3gym.bench.common import machine_info
+
+    quad = quad_sim.Quadrotor.crazyflie()
+    lim = limits or QuadLimits.from_params(quad.params)
+    units = (data or QuadDataConfig()).units
+    models = {name: Generator.load(p).double() for name, p in paths.items()}
+    glim = next(iter(models.values())).cfg.limits
+    problems = sample_quad_problems(n_problems, quad.params, data, seed=HELD_OUT_SEED, dtype=torch.float64,
+                                    gen_limits=glim)
+    results = {}
+    for name, gen in models.items():
+        t0 = time.perf_counter()
+        res = {"checkpoint": str(paths[name]), "problems": problem_metrics(gen, problems, lim, units)}
+        if waypoints:
+            res["flight"] = flight_metrics(gen, list(waypoints), quad, units)
+        res["wall_s"] = time.perf_counter() - t0
+        results[name] = res
+        log(f"{name}: align {res['problems']['align_deg_mean']:.3g} deg"
+            + (f", rms {1e3 * res['flight']['rms_tracking_error_mean']:.1f} mm, crash rate "
+               f"{res['flight']['crash_rate']:.2f}" if waypoints else ""))
+    payload = {"n_problems": n_problems, "held_out_seed": HELD_OUT_SEED, "waypoints": list(waypoints),
+               "limits": lim.as_dict(), "results": results, "targets": targets(results), "machine": machine_info()}
+    if out_dir is not None:
+        from se3gym.bench.common import write_results
+
+        write_results(Path(out_dir), "finetune", payload, markdown(payload))
+    return payload
+
+
+def targets(results: dict) -> dict:
+    """The issue's targets, checked where both models were evaluated (None where not measurable)."""
+    out = {}
+    if "pretrained" in results and "stage2" in results:
+        a0 = results["pretrained"]["problems"]["align_deg_mean"]
+        a2 = results["stage2"]["problems"]["align_deg_mean"]
+        out["align_reduction"] = a0 / max(a2, 1e-12)
+        out["align_reduction_ge_5x"] = bool(a0 >= 5.0 * a2)
+    fl = results.get("stage2", {}).get("flight")
+    if fl:
+        out["stage2_no_crash"] = fl["crash_rate"] == 0.0
+        out["stage2_rms_le_5cm"] = bool(fl["rms_tracking_error_max"] <= 0.05)
+    return out
+
+
+def markdown(payload: dict) -> str:
+    """The Markdown report of :func:`evaluate_checkpoints`'s payload."""
+    from se3gym.bench.common import markdown_table
+
+    res = payload["results"]
+    names = list(res)
+    keys = ["align_deg_mean", "align_deg_max", "violation_rate_align"] + [f"violation_rate_{k}" for k in QUAD_TERMS[1:]] \
+        + ["pose_error_mean", "energy_mean", "T_mean"]
+    lines = ["# Quadrotor fine-tuning: pretrained vs stage 1 vs stage 2", "",
+             f"Held-out quadrotor problems: {payload['n_problems']} (seed {payload['held_out_seed']}), raw network "
+             "plans. Alignment: angle between body z and the desired force m (a + g e3). Violation rate: share of "
+             "problems over the limit somewhere (alignment: mean angle over 2 deg). Pose error |log(gT^-1 g_hat_T)|_W^2 and energy J_3 in planning units.",
+             "", markdown_table(["metric"] + names, [[k] + [res[n]["problems"][k] for n in names] for k in keys])]
+    if payload["waypoints"]:
+        fk = ["rms_tracking_error_mean", "rms_tracking_error_max", "crash_rate", "saturation_share_mean"]
+        lines += ["", f"Flights in quad_sim: {len(payload['waypoints'])} random courses with "
+                  f"{payload['waypoints']} waypoints, refined plans (as `se3gym fly`); errors in m.", "",
+                  markdown_table(["metric"] + names, [[k] + [res[n]["flight"][k] for n in names] for k in fk])]
+    if payload["targets"]:
+        lines += ["", "Targets (issue 7): " + ", ".join(f"{k} = {v}" for k, v in payload["targets"].items())]
+    return "\n".join(lines)

@@ -1,0 +1,275 @@
+"""Fine-tuning loop (both stages) and stage 1: adapt the pretrained generator to quadrotor problems.
+
+Stage 1 starts from a generator checkpoint (``init``) and minimises the generator's own training
+loss (``se3gym.generator.losses``: objective, EL residual, augmented-Lagrangian pose and dynamic
+terms, with its :class:`~se3gym.generator.losses.Multipliers`) on fresh draws from
+:func:`finetune.data.sample_quad_problems` under ``W_quad`` (planning units). The loop,
+:func:`run_finetune`, is shared with stage 2, which adds its terms through an :class:`Objective`.
+
+The generator's ``se3gym.generator.train.train`` draws its own synthetic problems and has no hook for
+another data source, so this module has its own (thin) loop; it reuses that module's learning-rate
+schedule ``lr_at`` and validation ``evaluate``, and the checkpoint helpers of
+``se3gym.generator.checkpoint`` (atomic snapshots ``out_dir/last.pt`` with optimizer, multipliers and
+step; resume; a model-only export with ``meta``).
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from finetune.data import QuadDataConfig, QuadProblems, sample_quad_problems
+from se3gym.envs.units import PlanningUnits
+from se3gym.generator import checkpoint as ckpt
+from se3gym.generator.losses import LossConfig, Multipliers, loss_terms, total_loss
+from se3gym.generator.model import Generator
+from se3gym.generator.train import evaluate, lr_at
+
+
+@dataclass(frozen=True, kw_only=True)
+class FinetuneConfig:
+    """Schedule and bookkeeping of a fine-tuning stage.
+
+    Attributes:
+        init: checkpoint the stage starts from (stage 1: the pretrained model; stage 2: stage 1's).
+        steps, batch: optimizer steps and problems per step.
+        lr, lr_min, warmup: peak / final learning rate, warmup steps (cosine schedule).
+        weight_decay, grad_clip: AdamW decay, gradient-norm clip.
+        seed: data seed.
+        eval_every: steps between validation rows of ``log.csv``; n_val: validation problems.
+        checkpoint_every_s: seconds between snapshots [s].
+        out_dir: folder of ``last.pt`` and ``log.csv``; export: model-only checkpoint at the end.
+        threads: torch threads. max_minutes: wall-clock stop [min]. stop_after: stop after this many
+            steps of this invocation (0: never). progress: tqdm bar. dtype: "float32" | "float64".
+    """
+
+    init: str = "assets/generator.pt"
+    steps: int = 400
+    batch: int = 128
+    lr: float = 1.0e-4
+    lr_min: float = 1.0e-6
+    warmup: int = 20
+    weight_decay: float = 1.0e-5
+    grad_clip: float = 1.0
+    seed: int = 0
+    eval_every: int = 50
+    n_val: int = 96
+    checkpoint_every_s: float = 120.0
+    out_dir: str = "runs/finetune_stage1"
+    export: str = ""
+    threads: int = 2
+    max_minutes: float = 1.0e9
+    stop_after: int = 0
+    progress: bool = True
+    dtype: str = "float32"
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch", "eval_every", "n_val", "threads", "warmup"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < (0 if name == "warmup" else 1):
+                raise ValueError(f"{name} must be a positive int, got {getattr(self, name)!r}")
+        for name in ("lr", "lr_min", "grad_clip", "checkpoint_every_s", "max_minutes"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v > 0 and not math.isnan(v)):
+                raise ValueError(f"{name} must be a number > 0, got {v!r}")
+        if self.dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+
+
+class Objective:
+    """Stage 1's loss: the generator's augmented Lagrangian (``loss_terms`` + ``total_loss``)."""
+
+    def __init__(self, gen: Generator, loss: LossConfig):
+        self.gen, self.loss = gen, loss
+        self.mult = Multipliers(loss)
+
+    def __call__(self, plan, batch: QuadProblems, step: int) -> tuple[torch.Tensor, dict[str, float]]:
+        """Scalar loss and batch means of every term of ``plan`` (the generator's output on ``batch``)."""
+        cfg, lc = self.gen.cfg, self.loss
+        bd = batch.boundary()
+        terms = loss_terms(plan, bd, batch.W, lc, cfg.limits, cfg.s, cfg.variant, with_el=step % lc.el_every == 0)
+        return total_loss(terms, lc, self.mult, el_factor=float(lc.el_every))
+
+    def update(self, means: dict[str, float]) -> None:
+        self.mult.update({k: means[k] for k in ("pose", "dyn", "bnd") if k in means})
+
+    def state_dict(self) -> dict:
+        return {"base": self.mult.state_dict()}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.mult = Multipliers(self.loss, d["base"])
+
+
+def _dtype(name: str) -> torch.dtype:
+    return {"float32": torch.float32, "float64": torch.float64}[name]
+
+
+def quad_params():
+    """Parameters of the shipped Crazyflie model (``quad_sim.Quadrotor.crazyflie().params``)."""
+    import quad_sim
+
+    return quad_sim.Quadrotor.crazyflie().params
+
+
+def run_finetune(fc: FinetuneConfig, data: QuadDataConfig, make_objective, *, stage: str,
+                 resume: bool = True, extra_meta: dict | None = None, log=print) -> tuple[dict, Generator]:
+    """Fine-tune from ``fc.init`` (module docstring); returns (last metrics, the generator).
+
+    Args:
+        make_objective: ``gen -> Objective`` (stage 1: :class:`Objective`).
+        stage: "stage1" | "stage2", written into the checkpoint meta.
+    """
+    torch.set_num_threads(fc.threads)
+    dtype = _dtype(fc.dtype)
+    out = Path(fc.out_dir)
+    last, log_path = out / "last.pt", out / "log.csv"
+    gen = Generator.load(fc.init).to(dtype)
+    init_meta = dict(getattr(gen, "meta", {}))
+    gen.train()
+    obj = make_objective(gen)
+    params = quad_params()
+    val = sample_quad_problems(fc.n_val, params, data, seed=10_000_019 + fc.seed, dtype=dtype,
+                               gen_limits=gen.cfg.limits)
+    opt = torch.optim.AdamW(gen.parameters(), lr=fc.lr, weight_decay=fc.weight_decay)
+    step0, elapsed0, metrics = 0, 0.0, {}
+    if resume and last.exists():
+        snap = ckpt.read(last)
+        gen.load_state_dict({k: v.to(dtype) for k, v in snap["state_dict"].items()})
+        opt.load_state_dict(snap["optimizer"])
+        obj.load_state_dict(snap["multipliers"])
+        step0, elapsed0, metrics = int(snap["step"]), float(snap["elapsed_s"]), dict(snap["meta"].get("metrics", {}))
+        log(f"resumed from {last} at step {step0}")
+    meta = {"stage": stage, "init": str(fc.init), "init_meta_data": init_meta.get("data", {}),
+            "finetune": dataclasses.asdict(fc), "quad_data": _data_dict(data), "loss": obj.loss.to_dict(),
+            **(extra_meta or {})}
+
+    def snapshot(step: int, elapsed: float) -> None:
+        p = ckpt.payload(gen, {**meta, "metrics": metrics, "step": step, "elapsed_s": elapsed})
+        p.update(optimizer=opt.state_dict(), multipliers=obj.state_dict(), step=step, elapsed_s=elapsed)
+        ckpt.atomic_save(p, last)
+
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=fc.steps, initial=step0, disable=not fc.progress, desc=f"se3gym finetune {stage}",
+               mininterval=5.0, dynamic_ncols=True)
+    t_start = t_ckpt = time.perf_counter()
+    step, elapsed = step0, elapsed0
+    while step < fc.steps:
+        batch = sample_quad_problems(fc.batch, params, data, seed=fc.seed * 1_000_003 + step, dtype=dtype,
+                                     gen_limits=gen.cfg.limits)
+        for grp in opt.param_groups:
+            grp["lr"] = lr_at(fc, step)
+        plan, _ = gen(batch.boundary(), batch.W)
+        loss, means = obj(plan, batch, step)
+        if not math.isfinite(means["loss"]):
+            raise FloatingPointError(f"non-finite loss at step {step}: {means}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gnorm = float(torch.nn.utils.clip_grad_norm_(gen.parameters(), fc.grad_clip))
+        opt.step()
+        obj.update(means)
+        step += 1
+        elapsed = elapsed0 + time.perf_counter() - t_start
+        bar.update(1)
+        bar.set_postfix(loss=f"{means['loss']:.3g}", pose=f"{means.get('pose', 0):.3g}", refresh=False)
+        if step % fc.eval_every == 0 or step == fc.steps:
+            gen.eval()
+            with torch.no_grad():
+                vplan, _ = gen(val.boundary(), val.W)
+                _, vmeans = obj(vplan, val, 1)
+            metrics = {"step": step, "elapsed_s": round(elapsed, 1), "lr": lr_at(fc, step - 1), "grad_norm": gnorm,
+                       **{f"train_{k}": v for k, v in means.items()},
+                       **{f"val_{k}": v for k, v in vmeans.items() if k not in ("loss",)},
+                       "val_loss": vmeans["loss"], **evaluate(gen, val.problems)}
+            gen.train()
+            new = not log_path.exists()
+            log_path.parent.mkdir(parents=True, exist_ok=True)
+            with open(log_path, "a", newline="") as fh:
+                w = csv.DictWriter(fh, fieldnames=list(metrics), extrasaction="ignore")
+                if new:
+                    w.writeheader()
+                w.writerow(metrics)
+            log(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in metrics.items()
+                         if not k.startswith("train_") or k == "train_loss"))
+        stop = elapsed > 60.0 * fc.max_minutes or (fc.stop_after > 0 and step - step0 >= fc.stop_after)
+        if time.perf_counter() - t_ckpt > fc.checkpoint_every_s or step == fc.steps or stop:
+            snapshot(step, elapsed)
+            t_ckpt = time.perf_counter()
+        if stop:
+            log(f"stopping at step {step} (max_minutes={fc.max_minutes}, stop_after={fc.stop_after})")
+            break
+    bar.close()
+    gen.eval()
+    if fc.export and step >= fc.steps:
+        ckpt.save(gen, fc.export, {**meta, "metrics": metrics, "step": step, "elapsed_s": elapsed})
+        log(f"exported {fc.export}")
+    return metrics, gen
+
+
+def _data_dict(data: QuadDataConfig) -> dict:
+    d = dataclasses.asdict(data)
+    d["units"] = {"length": data.units.length}
+    d["phases"] = list(data.phases)
+    d["T_range"] = list(data.T_range)
+    return d
+
+
+@dataclass(frozen=True, kw_only=True)
+class Stage1Config:
+    """A stage-1 run: ``[finetune]``, ``[loss]`` (generator ``LossConfig``), ``[data]`` (``QuadDataConfig``)."""
+
+    finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    data: QuadDataConfig = field(default_factory=QuadDataConfig)
+
+
+def load_sections(path: str | Path, allowed: set[str]) -> dict:
+    """A TOML config as a dict (``FileNotFoundError`` / ``ValueError`` naming the file)."""
+    import tomllib
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"fine-tuning config not found: {path}")
+    with open(path, "rb") as f:
+        try:
+            d = tomllib.load(f)
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"{path} is not valid TOML: {exc}") from exc
+    unknown = set(d) - allowed
+    if unknown:
+        raise ValueError(f"{path}: unknown config sections {sorted(unknown)} (allowed: {sorted(allowed)})")
+    return d
+
+
+def build_common(d: dict, path) -> tuple[FinetuneConfig, LossConfig, QuadDataConfig]:
+    """The ``[finetune]``, ``[loss]`` and ``[data]`` sections as dataclasses."""
+    loss_d = dict(d.get("loss", {}))
+    for k in ("lambda0", "rho", "eta", "lambda_max"):
+        if k in loss_d:
+            loss_d[k] = {**getattr(LossConfig(), k), **loss_d[k]}
+    data_d = dict(d.get("data", {}))
+    if "units" in data_d:
+        data_d["units"] = PlanningUnits(**data_d["units"])
+    for k in ("T_range", "phases"):
+        if k in data_d:
+            data_d[k] = tuple(data_d[k])
+    try:
+        return FinetuneConfig(**d.get("finetune", {})), LossConfig(**loss_d), QuadDataConfig(**data_d)
+    except TypeError as exc:
+        raise ValueError(f"{path}: {exc}") from exc
+
+
+def load_stage1(path: str | Path) -> Stage1Config:
+    """``assets/configs/finetune_stage1.toml``-style file -> :class:`Stage1Config`."""
+    fc, lc, dc = build_common(load_sections(path, {"finetune", "loss", "data"}), path)
+    return Stage1Config(finetune=fc, loss=lc, data=dc)
+
+
+def train_stage1(cfg: Stage1Config, resume: bool = True, log=print) -> tuple[dict, Generator]:
+    """Run (or resume) stage 1."""
+    return run_finetune(cfg.finetune, cfg.data, lambda gen: Objective(gen, cfg.loss), stage="stage1",
+                        resume=resume, log=log)

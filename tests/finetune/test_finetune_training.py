@@ -1,0 +1,152 @@
+"""Tiny fine-tuning runs: stage 2 lowers its loss, the anchor holds plans near stage 1's, snapshots
+resume exactly, the CLI runs both stages and the evaluation."""
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from _finetune_helpers import params, tiny_generator
+from finetune.data import sample_quad_problems
+from finetune.penalties import anchor
+from finetune.stage1 import FinetuneConfig, Stage1Config, train_stage1
+from finetune.stage2 import QuadPenaltyConfig, Stage2Config, Stage2Objective, train_stage2
+from se3gym.generator import Generator
+from se3gym.generator.losses import LossConfig
+
+LOSS = LossConfig(el_points=10, el_batch=4, n_steps=8, dyn_points=10)
+QUAD = QuadPenaltyConfig(points=8, anchor_points=8)
+
+
+@pytest.fixture(scope="module")
+def init(tmp_path_factory):
+    return str(tiny_generator(tmp_path_factory.mktemp("ft") / "init.pt"))
+
+
+def fcfg(init, out, **kw):
+    base = dict(init=init, steps=4, batch=8, eval_every=2, n_val=6, out_dir=str(out / "run"),
+                export=str(out / "export.pt"), progress=False, threads=1, warmup=1)
+    return FinetuneConfig(**{**base, **kw})
+
+
+def fixed_set():
+    return sample_quad_problems(24, params(), seed=4242, dtype=torch.float32)
+
+
+def stage2_loss(gen, ref, batch, loss=LOSS, quad=QUAD):
+    obj = Stage2Objective(gen, loss, quad, ref, params())
+    with torch.no_grad():
+        plan, _ = gen(batch.boundary(), batch.W)
+        return obj(plan, batch, 0)[1]
+
+
+def test_stage2_lowers_its_loss(init, tmp_path):
+    ref = Generator.load(init)
+    batch = fixed_set()
+    # the alignment term weighted up (its multiplier starts at 1e3), no EL term: a 15-step run with
+    # fresh draws each step must lower the stage-2 loss (same multipliers) on a fixed held-out set
+    loss = dataclasses.replace(LOSS, w_el=0.0)
+    quad = dataclasses.replace(QUAD, lambda0={k: 1e3 for k in QUAD.lambda0})
+    before = stage2_loss(Generator.load(init), ref, batch, loss, quad)
+    cfg = Stage2Config(finetune=fcfg(init, tmp_path, steps=15, batch=16, lr=1e-4, eval_every=15), loss=loss, quad=quad)
+    _, gen = train_stage2(cfg, resume=False, log=lambda *_: None)
+    after = stage2_loss(gen, ref, batch, loss, quad)
+    assert after["loss"] < before["loss"] - 0.1, (before["loss"], after["loss"])
+    assert after["align"] < before["align"], (before["align"], after["align"])
+    saved = Generator.load(tmp_path / "export.pt")
+    assert saved.meta["stage"] == "stage2" and saved.meta["step"] == 15
+
+
+def test_anchor_keeps_plans_near_stage1(init, tmp_path):
+    ref = Generator.load(init)
+    batch = fixed_set()
+    dist = {}
+    for w in (0.0, 1.0e3):
+        q = dataclasses.replace(QUAD, w_anchor=w, lambda0={k: 1e3 for k in QUAD.lambda0})
+        cfg = Stage2Config(finetune=fcfg(init, tmp_path / str(w), steps=10, batch=16, lr=1e-2, eval_every=10),
+                           loss=LOSS, quad=q)
+        _, gen = train_stage2(cfg, resume=False, log=lambda *_: None)
+        with torch.no_grad():
+            p, _ = gen(batch.boundary(), batch.W)
+            r, _ = ref(batch.boundary(), batch.W)
+            dist[w] = float(anchor(p, r, batch.W).mean())
+    assert dist[1.0e3] < 0.5 * dist[0.0], dist
+
+
+def test_resume_continues_exactly(init, tmp_path):
+    full = Stage1Config(finetune=fcfg(init, tmp_path / "a"), loss=LOSS)
+    train_stage1(full, resume=False, log=lambda *_: None)
+    part = Stage1Config(finetune=fcfg(init, tmp_path / "b", stop_after=2), loss=LOSS)
+    train_stage1(part, resume=False, log=lambda *_: None)
+    assert not (tmp_path / "b" / "export.pt").exists()  # stopped early: no export yet
+    msgs = []
+    train_stage1(dataclasses.replace(part, finetune=dataclasses.replace(part.finetune, stop_after=0)), log=msgs.append)
+    assert any("resumed" in m and "step 2" in m for m in msgs)
+    a = torch.load(tmp_path / "a" / "export.pt", weights_only=True)["state_dict"]
+    b = torch.load(tmp_path / "b" / "export.pt", weights_only=True)["state_dict"]
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    assert not list((tmp_path / "b" / "run").glob("*.tmp"))
+
+
+TOML = """
+[finetune]
+init = "{init}"
+export = "{export}"
+out_dir = "{out}"
+steps = 2
+batch = 8
+eval_every = 2
+n_val = 6
+warmup = 1
+threads = 1
+[loss]
+el_points = 10
+el_batch = 4
+n_steps = 8
+dyn_points = 10
+lambda0 = {{ pose = 5.0 }}
+[data]
+T_range = [2.0, 3.0]
+{extra}
+"""
+
+
+def test_cli_stage1_stage2_eval(init, tmp_path, capsys):
+    from se3gym.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["finetune", "--help"])
+    assert e.value.code == 0
+    s1, s2 = tmp_path / "s1.pt", tmp_path / "s2.pt"
+    (tmp_path / "a.toml").write_text(TOML.format(init=init, export=s1, out=tmp_path / "r1", extra=""))
+    (tmp_path / "b.toml").write_text(TOML.format(init="missing.pt", export=s2, out=tmp_path / "r2",
+                                                 extra="[quad]\npoints = 8\nlambda0 = { align = 50.0 }"))
+    assert main(["finetune", "stage1", "--config", str(tmp_path / "a.toml"), "--no-progress"]) == 0
+    assert main(["finetune", "stage2", "--config", str(tmp_path / "b.toml"), "--no-progress"]) == 2  # init missing
+    assert main(["finetune", "stage2", "--config", str(tmp_path / "b.toml"), "--init", str(s1), "--no-progress"]) == 0
+    g2 = Generator.load(s2)
+    assert g2.meta["stage"] == "stage2" and g2.meta["anchor"] == str(s1) and g2.meta["quad"]["lambda0"]["align"] == 50.0
+    capsys.readouterr()
+    assert main(["finetune", "eval", "--pretrained", init, "--stage1", str(s1), "--stage2", str(s2),
+                 "--problems", "8", "--waypoints", "2", "--out-dir", str(tmp_path / "res"), "--json"]) == 0
+    payload = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(payload["results"]) == {"pretrained", "stage1", "stage2"}
+    fl = payload["results"]["stage2"]["flight"]
+    assert fl["courses"] == 1 and fl["flights"][0]["waypoints"] == 2
+    assert "align_reduction" in payload["targets"]
+    assert (tmp_path / "res" / "finetune.md").read_text().startswith("# Quadrotor fine-tuning")
+    (tmp_path / "bad.toml").write_text("[nope]\n")
+    assert main(["finetune", "stage1", "--config", str(tmp_path / "bad.toml")]) == 2
+
+
+def test_shipped_configs_parse():
+    from finetune.stage1 import load_stage1
+    from finetune.stage2 import load_stage2
+    from se3gym.paths import ASSETS
+
+    c1 = load_stage1(ASSETS / "configs" / "finetune_stage1.toml")
+    c2 = load_stage2(ASSETS / "configs" / "finetune_stage2.toml")
+    assert c1.finetune.init == "assets/generator.pt" and c1.finetune.export == "assets/generator_quad_stage1.pt"
+    assert c2.finetune.init == c1.finetune.export and c2.finetune.export == "assets/generator_quad_stage2.pt"
+    assert c2.quad.lambda0["align"] > c2.quad.lambda0["rate"]
