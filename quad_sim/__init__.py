@@ -1,17 +1,17 @@
 """quad_sim: a MuJoCo Crazyflie-class quadrotor flown by a geometric SE(3) controller.
 
-``fly(FlatReference) -> FlightLog``; ``FlightLog.to_rerun(path)`` writes a Rerun replay.
+``fly(FlatReference) -> FlightLog``; ``Simulator`` flies segment after segment, keeping the state; ``FlightLog.to_rerun(path)`` writes a Rerun replay.
 quad_sim may import ``se3gym.geometry`` and ``se3gym.trajectory``, nothing further right.
 """
 from quad_sim.controller import ControllerConfig, GeometricController, attitude_error
 from quad_sim.flatness import FlatState, attitude_from_force, flat_to_state, reference_from_twist
-from quad_sim.flight import Disturbance, fly
+from quad_sim.flight import Disturbance, SimState, Simulator, fly
 from quad_sim.log import FlightLog
 from quad_sim.model import QuadParams, Quadrotor
 from quad_sim.reference import FlatReference
 
 __all__ = [
     "ControllerConfig", "Disturbance", "FlatReference", "FlatState", "FlightLog", "GeometricController",
-    "QuadParams", "Quadrotor", "attitude_error", "attitude_from_force", "flat_to_state", "fly",
+    "QuadParams", "Quadrotor", "SimState", "Simulator", "attitude_error", "attitude_from_force", "flat_to_state", "fly",
     "reference_from_twist",
 ]

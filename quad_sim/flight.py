@@ -1,4 +1,8 @@
-"""Fly a flat reference with the geometric controller in MuJoCo: ``fly(reference) -> FlightLog``.
+"""Fly flat references with the geometric controller in MuJoCo.
+
+``Simulator`` keeps the vehicle state between flights (segment after segment, as the Gymnasium
+environment flies them); ``fly(reference) -> FlightLog`` is a fresh ``Simulator`` started at the
+reference's initial state, flying it once. The step loop lives only in ``Simulator.fly``.
 
 The step loop (per control period ``dt_control``, split into physics steps of the model's timestep):
 measure the state (plus seeded sensor noise, if any), run the controller, turn its rotor-thrust
@@ -24,7 +28,7 @@ from quad_sim.model import Quadrotor
 from quad_sim.reference import FlatReference
 from quad_sim.so3np import exp as so3_exp
 
-__all__ = ["Disturbance", "fly", "MAX_DT_CONTROL"]
+__all__ = ["Disturbance", "SimState", "Simulator", "concatenate_logs", "fly", "MAX_DT_CONTROL"]
 
 #: Longest control period [s] (the Crazyflie's attitude loop needs >= 500 Hz).
 MAX_DT_CONTROL = 0.002
@@ -82,14 +86,281 @@ class Disturbance:
         return self.mass_scale != 1.0 or self.inertia_scale != (1.0, 1.0, 1.0)
 
 
-def _sensor_noise(dist: Disturbance, K: int):
-    """Noise of K samples: position, velocity (K, 3), attitude error rotations (K, 3, 3), rates (K, 3);
-    None where the std is 0. All four are drawn, in this order, so a seed fixes every one of them."""
-    rng = np.random.default_rng(dist.seed)
-    z = [rng.standard_normal((K, 3)) for _ in range(4)]
-    stds = (dist.position_noise, dist.velocity_noise, dist.attitude_noise, dist.rate_noise)
-    n_x, n_v, n_R, n_w = (std * zi if std > 0 else None for std, zi in zip(stds, z))
-    return n_x, n_v, (None if n_R is None else so3_exp(n_R)), n_w
+@dataclass(frozen=True)
+class SimState:
+    """The simulated vehicle's true state.
+
+    Attributes:
+        t: simulation time [s].
+        position: (3,) world position [m]; v_world: (3,) world velocity [m/s].
+        R: (3, 3) attitude, body to world; quat_wxyz: (4,) the same attitude as a quaternion.
+        omega_body: (3,) body angular velocity [rad/s].
+        rotor_speeds: (4,) rotor speeds [rad/s].
+    """
+
+    t: float
+    position: np.ndarray
+    v_world: np.ndarray
+    R: np.ndarray
+    quat_wxyz: np.ndarray
+    omega_body: np.ndarray
+    rotor_speeds: np.ndarray
+
+
+class Simulator:
+    """A stateful MuJoCo flight: reset once, then ``fly`` reference after reference, each flight
+    continuing from the state the previous one ended in.
+
+    Args:
+        quad: the vehicle model the controller believes in; default ``Quadrotor.crazyflie()``.
+        controller: default ``GeometricController(quad.params)``.
+        disturbance: wind, model mismatch (simulated mass/inertia scaled) and sensor noise; default
+            none. The noise generator is seeded at every ``reset``.
+        dt_control: control period [s], at most 0.002 and a whole multiple of the physics timestep.
+        divergence_bound: position error [m] beyond which a flight counts as diverged.
+        floor_margin: depth [m] below z = 0 at which the body counts as below the floor.
+
+    After a crash the simulator refuses to fly until the next ``reset``.
+    """
+
+    def __init__(self, quad: Quadrotor | None = None, controller: GeometricController | None = None, *,
+                 disturbance: Disturbance | None = None, dt_control: float = MAX_DT_CONTROL,
+                 divergence_bound: float = 1.0, floor_margin: float = 0.05) -> None:
+        quad = Quadrotor.crazyflie() if quad is None else quad
+        self.quad = quad
+        self.controller = GeometricController(quad.params) if controller is None else controller
+        self.disturbance = Disturbance() if disturbance is None else disturbance
+        if not (0 < dt_control <= MAX_DT_CONTROL + 1e-12):
+            raise ValueError(f"dt_control must lie in (0, {MAX_DT_CONTROL}] s (control at >= 500 Hz), got {dt_control}")
+        if not divergence_bound > 0 or not floor_margin >= 0:
+            raise ValueError("divergence_bound must be > 0 and floor_margin >= 0")
+        dist = self.disturbance
+        sim = quad
+        if dist.has_mismatch:
+            p = quad.params
+            sim = quad.with_params(mass=p.mass * dist.mass_scale, inertia=np.multiply(p.inertia, dist.inertia_scale))
+        self.sim = sim
+        h = sim.timestep
+        self.n_sub = int(round(dt_control / h))
+        if self.n_sub < 1 or abs(self.n_sub * h - dt_control) > 1e-9:
+            raise ValueError(f"dt_control={dt_control} s must be a whole multiple of the physics timestep {h} s")
+        self.dt_control, self.divergence_bound, self.floor_margin = dt_control, divergence_bound, floor_margin
+        self.model, self.data = sim.model, sim.make_data()
+        self._renderer = None
+        self._w = np.zeros(4)
+        self.time = 0.0
+        self.crash_reason: str | None = None
+        self._ready = False
+
+    # --- state ---------------------------------------------------------------------------------
+    def _hover_speeds(self) -> np.ndarray:
+        sp = self.sim.params
+        return np.full(4, math.sqrt(sp.mass * sp.gravity / (4 * sp.k_f)))
+
+    def reset(self, position, R, v_world, omega_body, rotor_speeds=None, t: float = 0.0) -> SimState:
+        """Put the vehicle in a state: position (3,) [m], R (3, 3) body to world, v_world (3,) [m/s],
+        omega_body (3,) [rad/s], rotor_speeds (4,) [rad/s] (default: hover speeds of the simulated
+        body), clock ``t`` [s]. Clears a crash and re-seeds the sensor noise."""
+        vals = {}
+        for name, v, shape in (("position", position, (3,)), ("R", R, (3, 3)), ("v_world", v_world, (3,)),
+                               ("omega_body", omega_body, (3,)), ("rotor_speeds", rotor_speeds, (4,))):
+            if v is None:
+                continue
+            a = np.asarray(v, dtype=float)
+            if a.shape != shape or not np.all(np.isfinite(a)):
+                raise ValueError(f"{name} must be a finite array of shape {shape}, got {a.shape}")
+            vals[name] = a
+        R = vals["R"]
+        if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+            raise ValueError("R must be a rotation matrix (orthonormal, det +1)")
+        if not math.isfinite(t):
+            raise ValueError(f"t must be finite, got {t}")
+        sp = self.sim.params
+        w = vals.get("rotor_speeds", self._hover_speeds())
+        self._w = np.clip(w, sp.omega_min, sp.omega_max)
+        mujoco.mj_resetData(self.model, self.data)  # also clears MuJoCo's warning counters
+        d = self.data
+        self.sim.set_state(d, vals["position"], R, vals["v_world"], vals["omega_body"])
+        d.xfrc_applied[self.sim.body_id, :3] = self.disturbance.wind_force
+        d.xfrc_applied[self.sim.body_id, 3:] = self.disturbance.wind_torque
+        self._rng = np.random.default_rng(self.disturbance.seed)
+        self._airborne = d.ncon == 0  # started on the ground: airborne once TAKEOFF_HEIGHT above the start
+        self._z_takeoff = float(vals["position"][2]) + TAKEOFF_HEIGHT
+        self.time, self.crash_reason, self._ready = float(t), None, True
+        return self.state()
+
+    def reset_to_reference(self, reference: FlatReference) -> SimState:
+        """Reset to the reference's initial state (position, velocity, attitude and body rates from
+        flatness), with rotor speeds at the thrusts that state needs, clock at ``reference.t[0]``."""
+        if not isinstance(reference, FlatReference):
+            raise ValueError(f"reference must be a FlatReference, got {type(reference).__name__}")
+        sp = self.sim.params
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ff0 = flat_to_state(reference.x_ddot[0], reference.x_dddot[0], reference.x_ddddot[0], reference.yaw[0],
+                                reference.yaw_dot[0], reference.yaw_ddot[0], sp.mass, sp.inertia)
+        if not (np.isfinite(ff0.R).all() and np.isfinite(ff0.omega).all()):
+            raise ValueError(f"reference is singular for the quadrotor at t = {reference.t[0]:.4g} s "
+                             "(free fall, x_ddot = -g e3, or thrust axis along the heading)")
+        u0 = sp.mixer_inv @ np.concatenate(([ff0.thrust], ff0.moment))
+        w = np.sqrt(np.clip(u0, sp.thrust_min, sp.thrust_max) / sp.k_f)
+        return self.reset(reference.x[0], ff0.R, reference.x_dot[0], ff0.omega, w, t=float(reference.t[0]))
+
+    def state(self) -> SimState:
+        """The current true state (copies)."""
+        if not self._ready:
+            raise RuntimeError("Simulator.state() before reset()")
+        a, b = self.sim.qpos_adr, self.sim.qvel_adr
+        q = np.array(self.data.qpos[a + 3 : a + 7])
+        R9 = np.zeros(9)
+        mujoco.mju_quat2Mat(R9, q)
+        return SimState(t=self.time, position=np.array(self.data.qpos[a : a + 3]),
+                        v_world=np.array(self.data.qvel[b : b + 3]), R=R9.reshape(3, 3), quat_wxyz=q,
+                        omega_body=np.array(self.data.qvel[b + 3 : b + 6]), rotor_speeds=self._w.copy())
+
+    @property
+    def crashed(self) -> bool:
+        return self.crash_reason is not None
+
+    # --- flying --------------------------------------------------------------------------------
+    def _noise(self, K: int):
+        """Sensor noise of K samples, drawn from the simulator's generator in a fixed order
+        (position, velocity, attitude, rates), None where the std is 0."""
+        dist = self.disturbance
+        z = [self._rng.standard_normal((K, 3)) for _ in range(4)]
+        stds = (dist.position_noise, dist.velocity_noise, dist.attitude_noise, dist.rate_noise)
+        n_x, n_v, n_R, n_w = (std * zi if std > 0 else None for std, zi in zip(stds, z))
+        return n_x, n_v, (None if n_R is None else so3_exp(n_R)), n_w
+
+    def fly(self, reference: FlatReference) -> FlightLog:
+        """Fly ``reference`` from the current state; returns this flight's log.
+
+        The flight covers [t[0], t[-1]] of the reference on the control grid (K samples); the log's
+        times are the simulator clock, which advances by (K - 1) dt_control. The state after the
+        flight is the log's last sample (its command is logged, not applied).
+        """
+        if not isinstance(reference, FlatReference):
+            raise ValueError(f"reference must be a FlatReference, got {type(reference).__name__}")
+        if not self._ready:
+            raise RuntimeError("Simulator.fly() before reset()")
+        if self.crashed:
+            raise RuntimeError(f"the simulator crashed ({self.crash_reason}); reset() before flying again")
+        dt_control, controller = self.dt_control, self.controller
+        K = int(math.floor(reference.duration / dt_control + 1e-9)) + 1
+        if K < 2:
+            raise ValueError(f"reference lasts {reference.duration} s, shorter than one control period {dt_control} s")
+        ref = reference.resample(reference.t[0] + dt_control * np.arange(K))
+        t = self.time + dt_control * np.arange(K)
+        cp = controller.params
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ff = flat_to_state(ref.x_ddot, ref.x_dddot, ref.x_ddddot, ref.yaw, ref.yaw_dot, ref.yaw_ddot,
+                               cp.mass, cp.inertia)
+        bad = ~(np.isfinite(ff.omega_dot).all(-1) & np.isfinite(ff.R).all((-1, -2)))
+        if bad.any():
+            raise ValueError(f"reference is singular for the quadrotor at t = {ref.t[bad][0]:.4g} s "
+                             "(free fall, x_ddot = -g e3, or thrust axis along the heading)")
+        n_x, n_v, E_R, n_w = self._noise(K)
+        sim, data, model, sp = self.sim, self.data, self.model, self.sim.params
+        L = {name: np.zeros((K,) + shape) for name, shape in (
+            ("position", (3,)), ("velocity", (3,)), ("quat_wxyz", (4,)), ("rotation", (3, 3)), ("body_rates", (3,)),
+            ("desired_rotation", (3, 3)), ("thrust", ()), ("moment", (3,)), ("rotor_thrust_cmd", (4,)),
+            ("rotor_speed", (4,)), ("rotor_speed_cmd", (4,)), ("e_R", (3,)), ("e_omega", (3,)))}
+        saturated = np.zeros(K, dtype=bool)
+        a, b = sim.qpos_adr, sim.qvel_adr
+        pos_v, quat_v = data.qpos[a : a + 3], data.qpos[a + 3 : a + 7]
+        vel_v, rate_v = data.qvel[b : b + 3], data.qvel[b + 3 : b + 6]
+        act = sim.actuator_ids
+        act_slice = slice(int(act[0]), int(act[0]) + 4) if np.all(np.diff(act) == 1) else act
+        alpha = math.exp(-sim.timestep / sp.tau_motor)
+        k_f, n_sub, w = sp.k_f, self.n_sub, self._w
+        R9 = np.zeros(9)
+        x_r, v_r, a_r, yaw_r, w_r, wd_r = ref.x, ref.x_dot, ref.x_ddot, ref.yaw.tolist(), ff.omega, ff.omega_dot
+        airborne, z_takeoff = self._airborne, self._z_takeoff
+        Wn = mujoco.mjtWarning
+        # MuJoCo's own checks are the cheap NaN test: a NaN/huge qpos, qvel or qacc makes it warn and
+        # reset the state to qpos0; a NaN ctrl makes it warn and apply 0. Either ends the flight here.
+        unstable = [data.warning[i] for i in (Wn.mjWARN_BADQPOS, Wn.mjWARN_BADQVEL, Wn.mjWARN_BADQACC)]
+        bad_ctrl = data.warning[Wn.mjWARN_BADCTRL]
+        crash_reason, n_done, k = None, K, 0
+        for k in range(K):
+            if bad_ctrl.number:
+                crash_reason, n_done = "non-finite rotor command", k
+                break
+            if unstable[0].number or unstable[1].number or unstable[2].number:
+                crash_reason, n_done = "simulation unstable (MuJoCo reset the state on a NaN or huge value)", k
+                break
+            mujoco.mju_quat2Mat(R9, quat_v)
+            R = R9.reshape(3, 3)
+            L["position"][k], L["velocity"][k], L["quat_wxyz"][k] = pos_v, vel_v, quat_v
+            L["rotation"][k], L["body_rates"][k], L["rotor_speed"][k] = R, rate_v, w
+            x_m = pos_v if n_x is None else pos_v + n_x[k]
+            v_m = vel_v if n_v is None else vel_v + n_v[k]
+            R_m = R if E_R is None else R @ E_R[k]
+            w_m = rate_v if n_w is None else rate_v + n_w[k]
+            thrusts, sat, f, M, R_d, e_R, e_w = controller.control(
+                x_m, v_m, R_m, w_m, x_r[k], v_r[k], a_r[k], yaw_r[k], w_r[k], wd_r[k])
+            w_cmd = controller.rotor_commands(thrusts, w)
+            L["desired_rotation"][k], L["thrust"][k], L["moment"][k] = R_d, f, M
+            L["rotor_thrust_cmd"][k], L["rotor_speed_cmd"][k], L["e_R"][k], L["e_omega"][k] = thrusts, w_cmd, e_R, e_w
+            saturated[k] = sat
+            # crash checks on the state of sample k (its command is logged, never applied)
+            if data.ncon and airborne:
+                crash_reason = "ground contact"
+            elif pos_v[2] < -self.floor_margin:
+                crash_reason = "below the floor"
+            else:
+                err = math.dist(pos_v, x_r[k])
+                if err > self.divergence_bound:
+                    crash_reason = f"divergence: position error {err:.3g} m > {self.divergence_bound} m"
+            airborne = airborne or pos_v[2] > z_takeoff
+            if crash_reason is not None:
+                n_done = k + 1
+                break
+            if k == K - 1:
+                break
+            for _ in range(n_sub):
+                w = w_cmd + (w - w_cmd) * alpha
+                data.ctrl[act_slice] = k_f * w * w
+                mujoco.mj_step(model, data)
+
+        crashed = crash_reason is not None
+        self._w, self._airborne, self.crash_reason = w, airborne, crash_reason
+        self.time = float(t[k])
+        keep = slice(0, n_done)
+        return FlightLog(
+            t=t[keep], ref_position=np.array(ref.x[keep]), ref_velocity=np.array(ref.x_dot[keep]),
+            ref_yaw=np.array(ref.yaw[keep]), saturated=saturated[keep],
+            **{name: arr[keep] for name, arr in L.items()},
+            crashed=crashed, crash_reason=crash_reason, crash_time=float(t[k]) if crashed else None,
+            dt_control=dt_control,
+            meta={"model": sim.source, "disturbance": asdict(self.disturbance), "controller": asdict(controller.config),
+                  "physics_timestep": sim.timestep, "rotor_xy": sp.rotor_xy},
+        )
+
+    # --- rendering -----------------------------------------------------------------------------
+    def render(self, width: int = 320, height: int = 240, camera: "str | int | mujoco.MjvCamera" = -1) -> np.ndarray:
+        """(height, width, 3) uint8 image of the current state (MuJoCo's offscreen renderer); ``camera``
+        a model camera (name or id, -1 the free camera) or an ``mujoco.MjvCamera``.
+
+        Needs a GL context: set ``MUJOCO_GL=egl`` (or ``osmesa``) before mujoco is first imported on
+        a machine without a display. Raises ``RuntimeError`` naming the cause when none can be made.
+        """
+        if not self._ready:
+            raise RuntimeError("Simulator.render() before reset()")
+        if self._renderer is None or (self._renderer.width, self._renderer.height) != (width, height):
+            self.close()
+            try:
+                self._renderer = mujoco.Renderer(self.model, height, width)
+            except Exception as exc:  # no display / no EGL / no OSMesa: mujoco raises several types
+                raise RuntimeError(f"MuJoCo cannot render here ({type(exc).__name__}: {exc}); set MUJOCO_GL=egl "
+                                   "or MUJOCO_GL=osmesa before importing mujoco") from exc
+        self._renderer.update_scene(self.data, camera=camera)
+        return self._renderer.render()
+
+    def close(self) -> None:
+        """Free the renderer, if one was made."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
 
 
 def fly(
@@ -102,7 +373,7 @@ def fly(
     divergence_bound: float = 1.0,
     floor_margin: float = 0.05,
 ) -> FlightLog:
-    """Fly ``reference`` and record the flight.
+    """Fly ``reference`` and record the flight (a fresh :class:`Simulator`, flown once).
 
     Args:
         reference: the flat reference; the flight covers [t[0], t[-1]] on the control grid.
@@ -120,121 +391,29 @@ def fly(
     """
     if not isinstance(reference, FlatReference):
         raise ValueError(f"reference must be a FlatReference, got {type(reference).__name__}")
-    quad = Quadrotor.crazyflie() if quad is None else quad
-    controller = GeometricController(quad.params) if controller is None else controller
-    dist = Disturbance() if disturbance is None else disturbance
-    if not (0 < dt_control <= MAX_DT_CONTROL + 1e-12):
-        raise ValueError(f"dt_control must lie in (0, {MAX_DT_CONTROL}] s (control at >= 500 Hz), got {dt_control}")
-    if not divergence_bound > 0 or not floor_margin >= 0:
-        raise ValueError("divergence_bound must be > 0 and floor_margin >= 0")
-    sim = quad
-    if dist.has_mismatch:
-        p = quad.params
-        sim = quad.with_params(mass=p.mass * dist.mass_scale, inertia=np.multiply(p.inertia, dist.inertia_scale))
-    h = sim.timestep
-    n_sub = int(round(dt_control / h))
-    if n_sub < 1 or abs(n_sub * h - dt_control) > 1e-9:
-        raise ValueError(f"dt_control={dt_control} s must be a whole multiple of the physics timestep {h} s")
-
+    sim = Simulator(quad, controller, disturbance=disturbance, dt_control=dt_control,
+                    divergence_bound=divergence_bound, floor_margin=floor_margin)
     K = int(math.floor(reference.duration / dt_control + 1e-9)) + 1
     if K < 2:
         raise ValueError(f"reference lasts {reference.duration} s, shorter than one control period {dt_control} s")
-    t = reference.t[0] + dt_control * np.arange(K)
-    ref = reference.resample(t)
-    cp = controller.params
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ff = flat_to_state(ref.x_ddot, ref.x_dddot, ref.x_ddddot, ref.yaw, ref.yaw_dot, ref.yaw_ddot,
-                           cp.mass, cp.inertia)
-    bad = ~(np.isfinite(ff.omega_dot).all(-1) & np.isfinite(ff.R).all((-1, -2)))
-    if bad.any():
-        raise ValueError(f"reference is singular for the quadrotor at t = {t[bad][0]:.4g} s "
-                         "(free fall, x_ddot = -g e3, or thrust axis along the heading)")
+    sim.reset_to_reference(reference)
+    return sim.fly(reference)
 
-    # initial state: the reference's, with rotor speeds at the thrusts the simulated body needs
-    sp = sim.params
-    ff0 = flat_to_state(ref.x_ddot[0], ref.x_dddot[0], ref.x_ddddot[0], ref.yaw[0], ref.yaw_dot[0],
-                        ref.yaw_ddot[0], sp.mass, sp.inertia)
-    u0 = sp.mixer_inv @ np.concatenate(([ff0.thrust], ff0.moment))
-    w = np.sqrt(np.clip(u0, sp.thrust_min, sp.thrust_max) / sp.k_f)
-    model, data = sim.model, sim.make_data()
-    sim.set_state(data, ref.x[0], ff.R[0], ref.x_dot[0], ff.omega[0])
-    data.xfrc_applied[sim.body_id, :3] = dist.wind_force
-    data.xfrc_applied[sim.body_id, 3:] = dist.wind_torque
 
-    n_x, n_v, E_R, n_w = _sensor_noise(dist, K)
-
-    L = {name: np.zeros((K,) + shape) for name, shape in (
-        ("position", (3,)), ("velocity", (3,)), ("quat_wxyz", (4,)), ("rotation", (3, 3)), ("body_rates", (3,)),
-        ("desired_rotation", (3, 3)), ("thrust", ()), ("moment", (3,)), ("rotor_thrust_cmd", (4,)),
-        ("rotor_speed", (4,)), ("rotor_speed_cmd", (4,)), ("e_R", (3,)), ("e_omega", (3,)))}
-    saturated = np.zeros(K, dtype=bool)
-    a, b = sim.qpos_adr, sim.qvel_adr
-    pos_v, quat_v = data.qpos[a : a + 3], data.qpos[a + 3 : a + 7]
-    vel_v, rate_v = data.qvel[b : b + 3], data.qvel[b + 3 : b + 6]
-    act = sim.actuator_ids
-    act_slice = slice(int(act[0]), int(act[0]) + 4) if np.all(np.diff(act) == 1) else act
-    alpha = math.exp(-h / sp.tau_motor)
-    k_f = sp.k_f
-    R9 = np.zeros(9)
-    x_r, v_r, a_r, yaw_r, w_r, wd_r = ref.x, ref.x_dot, ref.x_ddot, ref.yaw.tolist(), ff.omega, ff.omega_dot
-    airborne = data.ncon == 0  # started on the ground: airborne once TAKEOFF_HEIGHT above the start
-    z_takeoff = float(pos_v[2]) + TAKEOFF_HEIGHT
-    W = mujoco.mjtWarning
-    # MuJoCo's own checks are the cheap NaN test: a NaN/huge qpos, qvel or qacc makes it warn and
-    # reset the state to qpos0; a NaN ctrl makes it warn and apply 0. Either ends the flight here.
-    unstable = [data.warning[i] for i in (W.mjWARN_BADQPOS, W.mjWARN_BADQVEL, W.mjWARN_BADQACC)]
-    bad_ctrl = data.warning[W.mjWARN_BADCTRL]
-    crash_reason, n_done, k = None, K, 0
-    for k in range(K):
-        if bad_ctrl.number:
-            crash_reason, n_done = "non-finite rotor command", k
-            break
-        if unstable[0].number or unstable[1].number or unstable[2].number:
-            crash_reason, n_done = "simulation unstable (MuJoCo reset the state on a NaN or huge value)", k
-            break
-        mujoco.mju_quat2Mat(R9, quat_v)
-        R = R9.reshape(3, 3)
-        L["position"][k], L["velocity"][k], L["quat_wxyz"][k] = pos_v, vel_v, quat_v
-        L["rotation"][k], L["body_rates"][k], L["rotor_speed"][k] = R, rate_v, w
-        x_m = pos_v if n_x is None else pos_v + n_x[k]
-        v_m = vel_v if n_v is None else vel_v + n_v[k]
-        R_m = R if E_R is None else R @ E_R[k]
-        w_m = rate_v if n_w is None else rate_v + n_w[k]
-        thrusts, sat, f, M, R_d, e_R, e_w = controller.control(
-            x_m, v_m, R_m, w_m, x_r[k], v_r[k], a_r[k], yaw_r[k], w_r[k], wd_r[k])
-        w_cmd = controller.rotor_commands(thrusts, w)
-        L["desired_rotation"][k], L["thrust"][k], L["moment"][k] = R_d, f, M
-        L["rotor_thrust_cmd"][k], L["rotor_speed_cmd"][k], L["e_R"][k], L["e_omega"][k] = thrusts, w_cmd, e_R, e_w
-        saturated[k] = sat
-        # crash checks on the state of sample k (its command is logged, never applied)
-        ncon = data.ncon
-        if ncon and airborne:
-            crash_reason = "ground contact"
-        elif pos_v[2] < -floor_margin:
-            crash_reason = "below the floor"
-        else:
-            err = math.dist(pos_v, x_r[k])
-            if err > divergence_bound:
-                crash_reason = f"divergence: position error {err:.3g} m > {divergence_bound} m"
-        airborne = airborne or pos_v[2] > z_takeoff
-        if crash_reason is not None:
-            n_done = k + 1
-            break
-        if k == K - 1:
-            break
-        for _ in range(n_sub):
-            w = w_cmd + (w - w_cmd) * alpha
-            data.ctrl[act_slice] = k_f * w * w
-            mujoco.mj_step(model, data)
-
-    crashed = crash_reason is not None
-    keep = slice(0, n_done)
-    return FlightLog(
-        t=t[keep], ref_position=np.array(ref.x[keep]), ref_velocity=np.array(ref.x_dot[keep]),
-        ref_yaw=np.array(ref.yaw[keep]), saturated=saturated[keep],
-        **{name: arr[keep] for name, arr in L.items()},
-        crashed=crashed, crash_reason=crash_reason, crash_time=float(t[k]) if crashed else None,
-        dt_control=dt_control,
-        meta={"model": sim.source, "disturbance": asdict(dist), "controller": asdict(controller.config),
-              "physics_timestep": h, "rotor_xy": sp.rotor_xy},
-    )
+def concatenate_logs(logs: list[FlightLog]) -> FlightLog:
+    """Segment logs of one ``Simulator`` flown back to back -> one log (a segment's first sample is
+    dropped where it repeats the previous segment's last time). Crash fields from the last log."""
+    if not logs:
+        raise ValueError("concatenate_logs needs at least one log")
+    arrays = [f for f in ("t", "position", "velocity", "quat_wxyz", "rotation", "body_rates", "ref_position",
+                          "ref_velocity", "ref_yaw", "desired_rotation", "thrust", "moment", "rotor_thrust_cmd",
+                          "rotor_speed", "rotor_speed_cmd", "e_R", "e_omega", "saturated")]
+    parts, end = [], None
+    for log in logs:
+        start = 1 if end is not None and len(log) and abs(log.t[0] - end) < 1e-9 else 0
+        parts.append({f: getattr(log, f)[start:] for f in arrays})
+        end = log.t[-1] if len(log) else end
+    last = logs[-1]
+    return FlightLog(**{f: np.concatenate([p[f] for p in parts]) for f in arrays}, crashed=last.crashed,
+                     crash_reason=last.crash_reason, crash_time=last.crash_time, dt_control=last.dt_control,
+                     meta=dict(last.meta))

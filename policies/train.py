@@ -1,0 +1,140 @@
+"""Train a residual policy on ``SE3Waypoints-v0``: vector envs, evaluation callback, checkpoints.
+
+``train(TrainConfig(...))`` writes under ``out_dir``: ``{algo}_final.zip`` (the last model),
+``best_model.zip`` (best mean evaluation return, SB3's ``EvalCallback``), ``eval/evaluations.npz``,
+``checkpoints/{algo}_<steps>_steps.zip`` and ``train_config.json``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from policies.residual import ALGOS, PolicyConfig, make_model
+
+__all__ = ["ENV_ID", "TrainConfig", "make_envs", "train"]
+
+#: The id workers use: the ``se3gym:`` prefix makes each worker import se3gym (which registers it).
+ENV_ID = "se3gym:SE3Waypoints-v0"
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    """One training run.
+
+    Attributes:
+        algo: ``"ppo"`` or ``"sac"``.
+        timesteps: environment steps (segments) to train for.
+        n_envs: parallel environments (``SubprocVecEnv`` if > 1, else in process).
+        seed: seed of the model and of the training courses.
+        generator: generator checkpoint name (``"pretrained"``, ``"stage1"``, ``"stage2"``) or path.
+        env: ``WaypointsConfig`` overrides (field -> value).
+        eval_freq: evaluate every this many steps (all envs together); 0 disables.
+        n_eval_episodes: courses per evaluation; eval_seed: seed of the evaluation env, re-applied
+            before every evaluation (the same courses each time).
+        checkpoint_freq: save a checkpoint every this many steps; 0 disables.
+        out_dir: output folder.
+        progress_bar: SB3's progress bar (needs tqdm and rich).
+        torch_threads: torch threads per process.
+        init: start from this saved model (same algo) instead of a fresh zero-residual one.
+    """
+
+    algo: str = "ppo"
+    timesteps: int = 10_000
+    n_envs: int = 1
+    seed: int = 0
+    generator: str = "pretrained"
+    env: dict = field(default_factory=dict)
+    eval_freq: int = 1_000
+    n_eval_episodes: int = 5
+    eval_seed: int = 900_000
+    checkpoint_freq: int = 2_000
+    out_dir: str = "runs/rl"
+    progress_bar: bool = True
+    torch_threads: int = 1
+    init: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
+        for name in ("timesteps", "n_envs", "n_eval_episodes", "torch_threads"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"TrainConfig.{name} must be an int >= 1, got {v!r}")
+        for name in ("eval_freq", "checkpoint_freq"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 0:
+                raise ValueError(f"TrainConfig.{name} must be an int >= 0, got {v!r}")
+        from se3gym.envs.waypoints import WaypointsConfig
+
+        unknown = set(self.env) - {f.name for f in dataclasses.fields(WaypointsConfig)}
+        if unknown:
+            raise ValueError(f"TrainConfig.env has unknown WaypointsConfig fields {sorted(unknown)}")
+
+
+def _seeded_eval_callback(eval_env, seed: int, **kw):
+    """SB3's ``EvalCallback`` that re-seeds the evaluation env before every evaluation, so each
+    evaluation flies the same courses and ``best_model.zip`` is chosen on a fixed set."""
+    from stable_baselines3.common.callbacks import EvalCallback
+
+    class SeededEvalCallback(EvalCallback):
+        def _on_step(self) -> bool:
+            if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
+                self.eval_env.seed(seed)
+            return super()._on_step()
+
+    return SeededEvalCallback(eval_env, **kw)
+
+
+def make_envs(cfg: TrainConfig, n_envs: int, seed: int):
+    """An SB3 VecEnv of ``n_envs`` monitored ``SE3Waypoints-v0`` envs (subprocesses if > 1)."""
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    kwargs = {"generator": str(cfg.generator), "torch_threads": cfg.torch_threads, **cfg.env}
+    vec_cls = SubprocVecEnv if n_envs > 1 else DummyVecEnv
+    extra = {"vec_env_kwargs": {"start_method": "forkserver"}} if n_envs > 1 else {}
+    return make_vec_env(ENV_ID, n_envs=n_envs, seed=seed, env_kwargs=kwargs, vec_env_cls=vec_cls, **extra)
+
+
+def train(cfg: TrainConfig, policy: PolicyConfig | None = None) -> Path:
+    """Train; returns the path of the final model."""
+    import torch
+    from stable_baselines3.common.callbacks import CheckpointCallback
+
+    torch.set_num_threads(cfg.torch_threads)
+    policy = PolicyConfig() if policy is None else policy
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "train_config.json").write_text(json.dumps(
+        {"train": dataclasses.asdict(cfg), "policy": dataclasses.asdict(policy)}, indent=2) + "\n")
+    envs = make_envs(cfg, cfg.n_envs, cfg.seed)
+    callbacks = []
+    eval_env = None
+    if cfg.checkpoint_freq:
+        callbacks.append(CheckpointCallback(save_freq=max(cfg.checkpoint_freq // cfg.n_envs, 1),
+                                            save_path=str(out / "checkpoints"), name_prefix=cfg.algo))
+    if cfg.eval_freq:
+        eval_env = make_envs(cfg, 1, cfg.eval_seed)
+        callbacks.append(_seeded_eval_callback(
+            eval_env, cfg.eval_seed, n_eval_episodes=cfg.n_eval_episodes, eval_freq=max(cfg.eval_freq // cfg.n_envs, 1),
+            deterministic=True, best_model_save_path=str(out), log_path=str(out / "eval"), verbose=0))
+    try:
+        if cfg.init is None:
+            model = make_model(cfg.algo, envs, policy, seed=cfg.seed)
+        else:
+            from policies.residual import load_model
+
+            model = load_model(cfg.init, cfg.algo)
+            model.set_env(envs)
+            model.set_random_seed(cfg.seed)
+        model.learn(total_timesteps=cfg.timesteps, callback=callbacks, progress_bar=cfg.progress_bar,
+                    reset_num_timesteps=cfg.init is None)
+        final = out / f"{cfg.algo}_final.zip"
+        model.save(final)
+    finally:
+        envs.close()
+        if eval_env is not None:
+            eval_env.close()
+    return final

@@ -1,0 +1,138 @@
+"""Residual policies: zero output at init, tiny PPO/SAC learn runs, save/load, the rl CLI, evaluation."""
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "envs"))
+from _env_helpers import tiny_checkpoint, tiny_generator  # noqa: E402
+
+from policies.evaluate import compare, summarize  # noqa: E402
+from policies.residual import PolicyConfig, load_model, make_model, sb3_kwargs  # noqa: E402
+from se3gym.cli import main  # noqa: E402
+from se3gym.envs.waypoints import SE3WaypointsEnv  # noqa: E402
+
+SMALL = PolicyConfig(net_arch=(16, 16), ppo_n_steps=32, ppo_batch_size=16, ppo_n_epochs=2, sac_learning_starts=8,
+                     sac_batch_size=8, sac_buffer_size=256)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return SE3WaypointsEnv(generator=tiny_generator(), n_waypoints=1, leg=(0.1, 0.15))  # short segments: fast
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    return tiny_checkpoint(tmp_path_factory.mktemp("gen"))
+
+
+def _obs(env, n=16):
+    rng = np.random.default_rng(0)
+    return rng.uniform(-5, 5, (n,) + env.observation_space.shape).astype(np.float32)
+
+
+@pytest.mark.parametrize("algo", ["ppo", "sac"])
+def test_residual_is_zero_at_init(env, algo):
+    model = make_model(algo, env, SMALL, seed=0)
+    a, _ = model.predict(_obs(env), deterministic=True)
+    np.testing.assert_array_equal(a, 0.0)
+    # stochastic actions explore around zero
+    s, _ = model.predict(_obs(env), deterministic=False)
+    assert np.abs(s).max() > 0
+
+
+def test_tiny_ppo_learn_save_load(env, tmp_path):
+    model = make_model("ppo", env, SMALL, seed=0)
+    model.learn(total_timesteps=128)
+    obs = _obs(env)
+    a, _ = model.predict(obs, deterministic=True)
+    assert np.abs(a).max() > 0  # training moved the residual off zero
+    path = tmp_path / "ppo.zip"
+    model.save(path)
+    b, _ = load_model(path).predict(obs, deterministic=True)
+    np.testing.assert_array_equal(a, b)
+
+
+def test_tiny_sac_learn_save_load(env, tmp_path):
+    model = make_model("sac", env, SMALL, seed=0)
+    model.learn(total_timesteps=24)
+    obs = _obs(env, 4)
+    a, _ = model.predict(obs, deterministic=True)
+    model.save(tmp_path / "sac.zip")
+    b, _ = load_model(tmp_path / "sac.zip").predict(obs, deterministic=True)
+    np.testing.assert_array_equal(a, b)
+
+
+def test_config_and_kwargs():
+    with pytest.raises(ValueError, match="algo"):
+        sb3_kwargs("dqn", PolicyConfig())
+    with pytest.raises(ValueError, match="gamma"):
+        PolicyConfig(gamma=1.5)
+    kw = sb3_kwargs("ppo", PolicyConfig(ppo_n_steps=7))
+    assert kw["n_steps"] == 7 and kw["policy_kwargs"]["log_std_init"] == PolicyConfig().log_std_init
+
+
+def test_load_model_errors(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        load_model(tmp_path / "none.zip")
+    bad = tmp_path / "bad.zip"
+    bad.write_text("not a zip")
+    with pytest.raises(ValueError, match="stable-baselines3"):
+        load_model(bad)
+
+
+@pytest.mark.parametrize("action", ["train", "eval"])
+def test_rl_help(action, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["rl", action, "--help"])
+    assert e.value.code == 0
+    assert "--generator" in capsys.readouterr().out
+
+
+def test_compare_and_summary():
+    zero = [{"seed": i, "return": 1.0 + 0.1 * i, "success": 1.0} for i in range(4)]
+    trained = [{"seed": i, "return": 2.0 + 0.1 * i, "success": 1.0} for i in range(4)]
+    c = compare(zero, trained)
+    assert c["return_diff_mean"] == pytest.approx(1.0) and c["return_diff_ci95"] == pytest.approx(0.0, abs=1e-12)
+    assert c["target_met"]
+    worse = [dict(e, success=0.0) for e in trained]
+    assert not compare(zero, worse)["target_met"]
+    with pytest.raises(ValueError, match="same courses"):
+        compare(zero, trained[::-1])
+    metrics = ("return", "success", "course_time", "tracking_error", "violation", "waypoints_reached", "crashed")
+    eps = [{m: float(i) for m in metrics} for i in range(3)]
+    s = summarize(eps)
+    assert s["return"]["mean"] == pytest.approx(1.0)
+    assert s["return"]["ci95"] == pytest.approx(1.96 * 1.0 / np.sqrt(3))
+
+
+def test_rl_train_and_eval_cli(ckpt, tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = main(["rl", "train", "--algo", "ppo", "--timesteps", "32", "--generator", str(ckpt), "--n-waypoints", "1",
+               "--eval-freq", "16", "--eval-episodes", "1", "--checkpoint-freq", "16", "--out", str(out),
+               "--no-progress", "--n-steps", "16", "--batch-size", "16"])
+    assert rc == 0
+    model = out / "ppo_final.zip"
+    assert model.exists() and (out / "best_model.zip").exists() and list((out / "checkpoints").glob("*.zip"))
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["model"] == str(model)
+    # fine-tuning continues the saved model
+    rc = main(["rl", "train", "--timesteps", "16", "--generator", str(ckpt), "--n-waypoints", "1", "--eval-freq", "0",
+               "--checkpoint-freq", "0", "--out", str(tmp_path / "ft"), "--no-progress", "--n-steps", "16",
+               "--batch-size", "16", "--init", str(model)])
+    assert rc == 0 and load_model(tmp_path / "ft" / "ppo_final.zip").num_timesteps == 32 + 16
+    res = tmp_path / "res"
+    rc = main(["rl", "eval", "--policy", str(model), "--generator", str(ckpt), "--episodes", "2", "--n-waypoints", "1",
+               "--out", str(res)])
+    assert rc == 0
+    payload = json.loads((res / "rl_eval.json").read_text())
+    assert set(payload["summaries"]) == {"zero_residual", "trained"}
+    assert len(payload["episodes"]["trained"]) == 2 and "target met" in (res / "rl_eval.md").read_text()
+    # the card is written from those files
+    assets = tmp_path / "assets"
+    assert main(["rl", "card", "--model", str(model), "--eval", str(res / "rl_eval.json"), "--out", str(assets)]) == 0
+    card = (assets / "POLICY.md").read_text()
+    assert (assets / "policy_ppo.zip").exists() and f"{payload['comparison']['return_diff_mean']:.4g}" in card
+    assert main(["rl", "card", "--model", str(out / "best_model.zip"), "--eval", str(res / "rl_eval.json"),
+                 "--out", str(assets)]) == 2  # the evaluation is of another model
