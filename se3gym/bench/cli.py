@@ -11,6 +11,11 @@ import importlib
 RUNNERS: dict[str, tuple[str, str]] = {
     "geometry": ("se3gym.bench.geometry", "timings of the geometry core (exp/log, integration, energy, EL)"),
     "flight": ("se3gym.bench.flight", "quadrotor tracking errors and real-time factor (quad_sim)"),
+    "generator": ("se3gym.bench.generator", "generator speed (batch / single plan, refinement) and speed-up over the reference"),
+    "env": ("se3gym.bench.env", "SE3Waypoints-v0 environment steps per second (plan + flight per segment)"),
+    "methods": ("se3gym.bench.methods", "the paper's benchmark: ours, refinement, optimizer, BVP-Opt, BVP-NN per metric family"),
+    "speed": ("se3gym.bench.speed", "generator latency/throughput vs batch size, as ratios to the optimizer and baselines"),
+    "ablation": ("se3gym.bench.ablation", "train loss/architecture variants on a reduced budget and compare them"),
 }
 
 

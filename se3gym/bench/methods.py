@@ -1,0 +1,386 @@
+"""``se3gym bench methods``: the paper's benchmark comparison ("Benchmark Comparison", its Table).
+
+Protocol. For each metric family, ``--n`` boundary-value problems (default 30) from the sampler
+(independent draws: no perturbed copies or reversals), spread evenly over the phases RR, RM, MM,
+seeded by ``--seed``; float64. Methods (``--methods``):
+
+=========  ==========================================================================
+ours       the generator's plan (``gen.plan``, no refinement), one problem per call
+refine     the same with Gauss-Newton refinement of the terminal pose (``refine=True``)
+opt        the reference optimizer :func:`se3gym.solvers.optimize`, T fixed to ours
+opt-free   the same with T free (objective ``J_3 + alpha_t T``): the optimal duration
+bvp        BVP-Opt (:func:`se3gym.solvers.bvp_opt`), T fixed to ours
+pinn       BVP-NN (:func:`se3gym.solvers.bvp_nn`), T fixed to ours
+=========  ==========================================================================
+
+The durations of the fixed-T baselines are those the generator chose (the paper's protocol).
+Every plan is measured the same way (:func:`figures`): :func:`se3gym.solvers.report.measure`
+with ``--n-steps`` Magnus-4 steps and ``--n-points`` collocation points, plus the dimensionless
+velocity/acceleration boundary error of :func:`se3gym.generator.losses.boundary_error`; the
+optimizer's pose equation and the refinement use the same ``--n-steps`` grid.
+
+Success: ``ours`` — a finite plan with ``T <= T_max``; ``refine`` — refinement converged
+(pose error <= its tolerance); solvers — their own ``SolveReport.success``.
+Solve time is wall clock per problem (the generator: one problem per call, batch 1).
+Writes ``methods.json``, ``methods.md``, ``methods_hist.png``, ``methods_trajectories.png``.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import inspect
+import time
+from pathlib import Path
+
+import numpy as np
+
+from se3gym.bench.common import RESULTS_DIR, machine_info, markdown_table, write_results
+
+METHODS = {"ours": "Ours", "refine": "Ours + refinement", "opt": "Reference optimizer",
+           "opt-free": "Reference optimizer (free T)", "bvp": "BVP-Opt", "pinn": "BVP-NN"}
+SOLVER_FUNCS = {"opt": "optimize", "opt-free": "optimize", "bvp": "bvp_opt", "pinn": "bvp_nn"}
+#: per-sample figure keys and their column titles
+COLUMNS = (("energy", "Energy"), ("el", "E.L. (RMS)"), ("bnd", "Vel/Acc"), ("pose", "Pose"),
+           ("T", "T [s]"), ("dyn", "Dyn. viol."), ("time_s", "Solve time [s]"))
+ALPHA_T = 50.0  # the reference optimizer's default time weight (objective J_3 + alpha_t T)
+
+
+def add_common_args(parser: argparse.ArgumentParser, n_default: int, n_help: str = "problems per metric family",
+                    checkpoint_help: str = "generator checkpoint (default: the shipped one)") -> None:
+    """Arguments the methods, speed and ablation runners share."""
+    parser.add_argument("--checkpoint", type=Path, default=None, help=checkpoint_help)
+    parser.add_argument("--n", type=int, default=n_default, help=n_help)
+    parser.add_argument("--seed", type=int, default=0, help="problem seed")
+    parser.add_argument("--out", type=Path, default=RESULTS_DIR, help="output folder (default docs/results)")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads")
+
+
+def build_parser(parser: argparse.ArgumentParser) -> None:
+    add_common_args(parser, 30)
+    parser.add_argument("--methods", default=",".join(METHODS), help="comma list of " + ", ".join(METHODS))
+    parser.add_argument("--families", default="W0,WH,WB,WC,WCB", help="comma list of metric families")
+    parser.add_argument("--max-iter", type=int, default=100, help="iteration budget of the solvers (paper: 100)")
+    parser.add_argument("--pinn-steps", type=int, default=1500, help="training steps of each BVP-NN instance")
+    parser.add_argument("--n-steps", type=int, default=64, help="Magnus-4 steps of every terminal pose")
+    parser.add_argument("--n-points", type=int, default=100, help="collocation points of EL residual and violation")
+    parser.add_argument("--traj-per-cell", type=int, default=4, help="trajectories per (family, phase) in the figure")
+    parser.add_argument("--workers", type=int, default=1, help="processes for the solver rows (one problem set each)")
+
+
+def command_line(runner: str, args: argparse.Namespace) -> str:
+    """The ``se3gym bench RUNNER ...`` command that reproduces ``args`` (every option spelled out)."""
+    parts = ["se3gym", "bench", runner]
+    for k, v in vars(args).items():
+        flag = "--" + k.replace("_", "-")
+        if isinstance(v, bool):
+            parts += [flag] if v else []
+        elif v is not None:
+            parts += [flag, str(v)]
+    return " ".join(parts)
+
+
+def parse_list(text: str, allowed, what: str) -> list[str]:
+    items = [x.strip() for x in text.split(",") if x.strip()]
+    bad = [x for x in items if x not in allowed]
+    if bad or not items:
+        raise ValueError(f"--{what} must be a comma list of {', '.join(allowed)}; got {text!r}")
+    return items
+
+
+def load_generator(checkpoint):
+    from se3gym.generator import Generator
+
+    return Generator.pretrained() if checkpoint is None else Generator.load(checkpoint)
+
+
+def checkpoint_info(checkpoint) -> dict:
+    """Path and SHA-256 of the checkpoint a result was made with."""
+    import hashlib
+
+    from se3gym.generator.pretrained import pretrained_path
+
+    path = Path(pretrained_path() if checkpoint is None else checkpoint)
+    return {"path": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+
+
+def benchmark_problems(family: str, n: int, seed: int, dtype=None):
+    """``n`` independent problems of ``family``, split evenly over RR, RM, MM (first phases get
+    the remainder), as one float64 :class:`~se3gym.generator.data.ProblemSet`."""
+    import torch
+
+    from se3gym.generator.data import PHASES, DataConfig, ProblemSet, sample_problems
+    from se3gym.generator.train import _seed
+
+    cfg = dataclasses.replace(DataConfig(), perturbed_copies=0, reverse_pairs=False)
+    sets = []
+    for i, ph in enumerate(PHASES):
+        k = n // len(PHASES) + (1 if i < n % len(PHASES) else 0)
+        if k:
+            g = torch.Generator().manual_seed(_seed(seed, "bench", family, ph))
+            sets.append(sample_problems(family, ph, k, cfg, g, dtype or torch.float64))
+    return ProblemSet.cat(sets)
+
+
+def figures(poly, bd, W, s: int, limits, n_steps: int, n_points: int) -> dict[str, np.ndarray]:
+    """Per-problem figures of a batch (N,) of plans: pose, energy, el, dyn, T, bnd (float arrays).
+
+    ``pose`` = ``|log(gT^-1 g_hat_T)|_W^2`` with ``n_steps`` Magnus-4 steps; ``el`` = RMS of
+    ``|E_s|_W`` over ``n_points`` points; ``dyn`` = ``Limits.violation``; ``bnd`` = the
+    dimensionless boundary-data error ``sum_k sum_end |(xi^(k) - target) / bound_k|^2``.
+    """
+    from se3gym.generator.losses import boundary_error
+    from se3gym.solvers.report import measure
+
+    rows: dict[str, list[float]] = {k: [] for k in ("pose", "energy", "el", "dyn", "T", "bnd")}
+    for i in range(W.shape[0]):
+        m = measure(poly[i], bd[i], W[i], s, limits, n_steps=n_steps, n_points=n_points)
+        for k, key in (("pose", "pose_error"), ("energy", "energy"), ("el", "el_residual"),
+                       ("dyn", "dyn_violation"), ("T", "T")):
+            rows[k].append(m[key])
+        rows["bnd"].append(float(boundary_error(poly[i], bd[i], s, limits)) if s >= 2 else 0.0)
+    return {k: np.asarray(v, dtype=float) for k, v in rows.items()}
+
+
+def solver(name: str):
+    """The solver function behind method ``name`` or None where the solvers package lacks it."""
+    import se3gym.solvers as solvers
+
+    return getattr(solvers, SOLVER_FUNCS[name], None)
+
+
+def _call(fn, bd, W, s, T, limits, max_iter: int, n_steps: int, pinn_steps: int | None = None):
+    """Call a solver with the keywords it accepts (the baselines' signatures differ: BVP-Opt takes no
+    limits, BVP-NN's budget is its training ``steps``)."""
+    kw = {"s": s, "T": T, "limits": limits, "max_iter": max_iter, "n_steps": n_steps}
+    if pinn_steps is not None:
+        kw["steps"] = pinn_steps
+    params = inspect.signature(fn).parameters
+    if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        kw = {k: v for k, v in kw.items() if k in params}
+    return fn(bd, W, **kw)
+
+
+def run_family(gen, method: str, ps, T_ours, args) -> dict[str, list]:
+    """Per-problem records of one method on one family's problems."""
+    import torch
+
+    s, lim, bd, W = gen.s, gen.cfg.limits, ps.boundary(), ps.W
+    plans, success, times, reasons = [], [], [], []
+    fn = None if method in ("ours", "refine") else solver(method)
+    if fn is None:  # untimed warm-up: first-call costs (lazy compilation, allocations) are not solve time
+        gen.plan(bd[:1], W[:1], refine=method == "refine", warn=False)
+    for i in range(len(ps)):
+        t0 = time.perf_counter()
+        if fn is None:
+            poly, info = gen.plan(bd[i:i + 1], W[i:i + 1], refine=method == "refine", return_info=True, warn=False)
+            dt = time.perf_counter() - t0
+            ok = bool(info.converged[0]) if method == "refine" else bool(info.finite[0]) and float(poly.T[0]) <= lim.T_max
+            plans.append(poly[0])
+            reasons.append("converged" if ok else "not converged" if method == "refine" else "non-finite plan")
+        else:
+            T = None if method == "opt-free" else float(T_ours[i])
+            try:
+                poly, rep = _call(fn, bd[i], W[i], s, T, lim, args.max_iter, args.n_steps, args.pinn_steps)
+                ok, reason = bool(rep.success), rep.reason
+            except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:  # a diverged solve is a failure
+                poly, ok, reason = None, False, f"raised {type(exc).__name__}: {exc}"
+            dt = time.perf_counter() - t0
+            plans.append(poly)
+            reasons.append(reason)
+        success.append(ok)
+        times.append(dt)
+    from se3gym.trajectory import TwistPolynomial
+
+    # a solver may return a non-finite plan (a failure): its figures are NaN, left out of the means
+    finite = [i for i, p in enumerate(plans)
+              if p is not None and bool(torch.isfinite(p.normalized).all() and torch.isfinite(p.T))]
+    rec = {k: [float("nan")] * len(plans) for k in ("pose", "energy", "el", "dyn", "T", "bnd")}
+    if finite:
+        idx = torch.tensor(finite)
+        stacked = TwistPolynomial.from_normalized(torch.stack([plans[i].normalized for i in finite]),
+                                                  torch.stack([plans[i].T for i in finite]))
+        for k, v in figures(stacked, bd[idx], W[idx], s, lim, args.n_steps, args.n_points).items():
+            for i, x in zip(finite, v.tolist()):
+                rec[k][i] = x
+    for i in set(range(len(plans))) - set(finite):
+        success[i] = False
+        reasons[i] += "" if plans[i] is None else "; non-finite plan"
+    rec.update(success=success, time_s=times, reason=reasons, phase=ps.phase_names)
+    return rec
+
+
+def solver_task(args: argparse.Namespace, family: str, method: str, T_ours: list[float]) -> dict[str, list]:
+    """``run_family`` of one solver method in a worker process (one torch thread)."""
+    import torch
+
+    torch.set_num_threads(1)
+    gen = load_generator(args.checkpoint)
+    gen.cfg = dataclasses.replace(gen.cfg, n_steps=args.n_steps)
+    return run_family(gen, method, benchmark_problems(family, args.n, args.seed), T_ours, args)
+
+
+def mean_std(values) -> tuple[float, float]:
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    return (float(v.mean()), float(v.std())) if v.size else (float("nan"), float("nan"))
+
+
+def cell(values) -> str:
+    """``mean (std)`` of per-sample values, 3 decimals or 3 significant digits."""
+    m, s = mean_std(values)
+    return f"{_fmt(m)} ({_fmt(s)})"
+
+
+def summarize(rec: dict[str, list]) -> dict:
+    """Success rate [%] and mean/std of every figure of one method's records."""
+    out = {"n": len(rec["success"]), "success_rate": 100.0 * float(np.mean(rec["success"])) if rec["success"] else float("nan")}
+    for key, _ in COLUMNS:
+        out[key] = dict(zip(("mean", "std"), mean_std(rec[key])))
+    return out
+
+
+def table(rows: list[tuple[str, str, dict]]) -> str:
+    """Markdown table: Family | Method | Success [%] | COLUMNS (mean (std))."""
+    header = ["Family", "Method", "Success [%]"] + [c for _, c in COLUMNS]
+    body = []
+    for fam, label, summ in rows:
+        body.append([fam, label, f"{summ['success_rate']:.1f}"]
+                    + [f"{_fmt(summ[k]['mean'])} ({_fmt(summ[k]['std'])})" for k, _ in COLUMNS])
+    return markdown_table(header, body)
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.3f}" if (1e-3 <= abs(x) < 1e4 or x == 0) else f"{x:.3g}"
+
+
+def _objective(rec: dict) -> np.ndarray:
+    """Per-problem ``J_3 + alpha_t T`` (the free-duration optimizer's objective)."""
+    return np.asarray(rec["energy"]) + ALPHA_T * np.asarray(rec["T"])
+
+
+def settings(args: argparse.Namespace) -> dict:
+    """The parsed arguments as JSON values."""
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+
+
+def duration_table(records: dict, families: list[str]) -> tuple[str, dict]:
+    """Generator T against the optimal T (free-duration optimizer), per family."""
+    rows, out = [], {}
+    for fam in families + ["all"]:
+        fams = families if fam == "all" else [fam]
+        t_g = np.concatenate([records[f]["ours"]["T"] for f in fams])
+        t_o = np.concatenate([records[f]["opt-free"]["T"] for f in fams])
+        o_g = np.concatenate([_objective(records[f]["ours"]) for f in fams])
+        o_o = np.concatenate([_objective(records[f]["opt-free"]) for f in fams])
+        out[fam] = {"T_ours": mean_std(t_g), "T_opt": mean_std(t_o), "T_ratio": mean_std(t_g / t_o),
+                    "objective_ratio": mean_std(o_g / o_o)}
+        rows.append([fam, cell(t_g), cell(t_o), cell(t_g / t_o), cell(o_g / o_o)])
+    md = markdown_table(["Family", "T ours [s]", "T optimal [s]", "T ours / T optimal",
+                         f"(J+{ALPHA_T:g}T) ours / optimal"], rows)
+    return md, out
+
+
+def _traj_paths(gen, families, k: int, seed: int, n_steps: int) -> dict:
+    """Ours' position paths, same end poses in every cell (the paper's diverse-trajectory figure)."""
+    import torch
+
+    from se3gym.generator.data import PHASES
+
+    g_fixed = benchmark_problems(families[0], 1, seed + 1).g[:1]
+    out = {}
+    for fam in families:
+        for ph in PHASES:
+            ps = benchmark_problems(fam, 3 * k, seed + 2)
+            ps = ps[ps.phase == PHASES.index(ph)]
+            ps = dataclasses.replace(ps, g=g_fixed.expand(len(ps), 4, 4).clone())
+            poly = gen.plan(ps.boundary(), ps.W, warn=False)
+            with torch.no_grad():
+                out[(fam, ph)] = poly.poses(n_steps)[..., :3, 3].numpy()
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from se3gym.bench import plots
+    from se3gym.generator.data import FAMILIES, PHASES
+
+    for name in ("n", "max_iter", "pinn_steps", "n_steps", "n_points", "threads", "workers"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    methods = parse_list(args.methods, list(METHODS), "methods")
+    families = parse_list(args.families, list(FAMILIES), "families")
+    missing = [m for m in methods if m in SOLVER_FUNCS and solver(m) is None]
+    if missing:
+        print(f"note: se3gym.solvers has no {', '.join(SOLVER_FUNCS[m] for m in missing)} yet; skipping {', '.join(missing)}")
+    methods = [m for m in methods if m not in missing]
+    torch.set_num_threads(args.threads)
+    gen = load_generator(args.checkpoint)
+    gen.cfg = dataclasses.replace(gen.cfg, n_steps=args.n_steps)  # one discretization for all methods
+    records: dict[str, dict[str, dict]] = {}
+    t_start = time.perf_counter()
+
+    def done(fam: str, m: str) -> None:
+        print(f"{fam} {METHODS[m]}: {summarize(records[fam][m])['success_rate']:.0f}% success "
+              f"({time.perf_counter() - t_start:.0f} s so far)", flush=True)
+
+    T_ours = {}
+    for fam in families:  # the generator rows first: the fixed-T baselines get exactly "Ours"' T
+        ps = benchmark_problems(fam, args.n, args.seed)
+        records[fam] = {}
+        for m in ("ours", "refine"):
+            if m in methods:
+                records[fam][m] = run_family(gen, m, ps, None, args)
+                done(fam, m)
+        T_ours[fam] = records[fam]["ours"]["T"] if "ours" in methods else run_family(gen, "ours", ps, None, args)["T"]
+    tasks = [(fam, m) for fam in families for m in methods if m in SOLVER_FUNCS]
+    if args.workers > 1 and len(tasks) > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = {(fam, m): pool.submit(solver_task, args, fam, m, T_ours[fam]) for fam, m in tasks}
+            for (fam, m), fut in futures.items():
+                records[fam][m] = fut.result()
+                done(fam, m)
+    else:
+        for fam, m in tasks:
+            records[fam][m] = run_family(gen, m, benchmark_problems(fam, args.n, args.seed), T_ours[fam], args)
+            done(fam, m)
+    records = {fam: {m: records[fam][m] for m in methods} for fam in families}  # table order
+    summary = {fam: {m: summarize(records[fam][m]) for m in methods} for fam in families}
+    pooled = {m: {k: sum((records[f][m][k] for f in families), []) for k in records[families[0]][m]} for m in methods}
+    summary["all"] = {m: summarize(pooled[m]) for m in methods}
+    head = table([("all", METHODS[m], summary["all"][m]) for m in methods])
+    per_family = table([(f, METHODS[m], summary[f][m]) for f in families for m in methods])
+    result = {"machine": machine_info(), "checkpoint": checkpoint_info(args.checkpoint),
+              "command": command_line("methods", args), "settings": settings(args),
+              "methods": {m: METHODS[m] for m in methods}, "families": families, "summary": summary,
+              "samples": records, "wall_s": time.perf_counter() - t_start}
+    md = [f"# Benchmark comparison\n\nCommand: `{command_line('methods', args)}`\n\n"
+          f"{args.n} problems per metric family (RR/RM/MM evenly), seed {args.seed}, "
+          f"{args.n_steps} Magnus-4 steps and {args.n_points} collocation points for every method; fixed-T "
+          f"baselines use the generator's T; solver budget {args.max_iter} iterations (BVP-NN: {args.pinn_steps} "
+          f"training steps); solvers in {args.workers} "
+          f"process(es). Mean (std) per problem.\n",
+          "## All families\n", head, "\n## Per family\n", per_family]
+    if "ours" in methods and "opt-free" in methods:
+        dmd, result["duration"] = duration_table(records, families)
+        md += ["\n## Generator duration against the optimal one\n", dmd]
+    md.append("\nSuccess: Ours — finite plan with T <= T_max; Ours + refinement — pose error <= the refinement "
+              "tolerance; solvers — their own convergence report. Energy J_3, E.L. = RMS |E_3|_W, Vel/Acc = "
+              "dimensionless boundary-data error, Pose = |log(gT^-1 g_hat_T)|_W^2, Dyn. viol. = c_dyn.")
+    if missing:
+        md.append(f"\nNot run (solver missing from se3gym.solvers): {', '.join(METHODS[m] for m in missing)}.")
+    hist = {METHODS[m]: {k: pooled[m][k] for k, _ in plots.HIST_FIGURES} for m in methods}
+    out = Path(args.out)
+    plots.histograms(hist, out / "methods_hist.png", title="Per-sample figures, all families")
+    if "ours" in methods:
+        paths = _traj_paths(gen, families, args.traj_per_cell, args.seed, args.n_steps)
+        plots.trajectory_grid(paths, families, PHASES, out / "methods_trajectories.png",
+                              title="Ours: same end poses, metric family (rows) x phase (columns)")
+    text = "\n".join(md)
+    print(text)
+    j, m = write_results(out, "methods", result, text)
+    print(f"wrote {j}, {m} and the PNGs")
+    return 0
