@@ -1,7 +1,8 @@
 """``se3gym fly``: plan a waypoint course with the generator and fly it in MuJoCo.
 
 By default: a seeded random course of 4 waypoints, planned segment by segment with the shipped
-generator (``assets/generator.pt``) plus exact-pose refinement, flown by the geometric SE(3)
+quadrotor fine-tuned generator (``assets/generator_quad_stage2.pt``, stage 2 of ``finetune/``) plus
+exact-pose refinement, flown by the geometric SE(3)
 controller on the Crazyflie-class model, recorded to ``flight.rrd``; a summary table, and with
 ``--json`` a last line of JSON.
 """
@@ -23,8 +24,9 @@ def build_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--course", type=Path, help="course file (.json or .toml); default: a random course")
     p.add_argument("--waypoints", type=int, default=4, help="waypoints of the random course (default 4)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random course and replanning (default 0)")
-    p.add_argument("--checkpoint", default="pretrained",
-                   help="generator checkpoint: 'pretrained' (assets/generator.pt), 'stage1', 'stage2' or a path")
+    p.add_argument("--checkpoint", default="stage2",
+                   help="generator checkpoint: 'stage2' (default: the quadrotor fine-tuned model, "
+                        "assets/generator_quad_stage2.pt), 'stage1', 'pretrained' (assets/generator.pt) or a path")
     p.add_argument("--replan", type=float, nargs="?", const=0.3, default=None, metavar="FRACTION",
                    help="replan at this fraction of every segment towards a moved goal (default 0.3 if given)")
     p.add_argument("--wind", type=float, nargs=3, default=None, metavar=("FX", "FY", "FZ"),

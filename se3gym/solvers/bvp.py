@@ -45,8 +45,8 @@ EL_CHUNK = 2048   # local polynomials per el_residual call
 _EPS = torch.finfo(torch.float64).eps
 
 
-class _BudgetExhausted(Exception):
-    pass
+class _Stop(Exception):
+    """Ends a solve early: the Newton budget is spent or the iterate left the finite numbers."""
 
 
 class _System:
@@ -69,6 +69,8 @@ class _System:
 
     def F(self, jet: Tensor) -> Tensor:
         """(M, K, 6) derivatives xi^(0..2s-2) -> (M, 6) E_s with xi^(2s-1) = 0."""
+        if not bool(torch.isfinite(jet).all()):
+            raise _Stop("solve_bvp diverged: the Newton iterate is not finite")
         fact = torch.tensor([math.factorial(k) for k in range(self.K)], dtype=torch.float64)
         coeffs = torch.cat((jet / fact[:, None], torch.zeros_like(jet[:, :1])), 1).transpose(1, 2)
         zero = torch.zeros(1, dtype=torch.float64)
@@ -89,7 +91,7 @@ class _System:
     def fun_jac(self, x: np.ndarray, y_np: np.ndarray) -> np.ndarray:
         self.jac_calls += 1
         if self.jac_calls > 2 * self.max_iter:
-            raise _BudgetExhausted
+            raise _Stop(f"iteration budget exhausted ({self.max_iter} Newton steps)")
         y = torch.from_numpy(np.ascontiguousarray(y_np))
         M, n, nj = y.shape[1], self.n, 6 * self.K
         jet, R, _ = self.split(y)
@@ -181,8 +183,8 @@ def bvp_opt(boundary: Boundary, W: Tensor, s: int = 3, T: float | Tensor | None 
                 res = solve_bvp(sys_.fun, sys_.bc, x0, y0, fun_jac=sys_.fun_jac, tol=tol, bc_tol=tol,
                                 max_nodes=max_nodes)
                 ok, reason, sol = bool(res.success), f"solve_bvp: {res.message}", res.sol
-            except _BudgetExhausted:
-                reason = f"iteration budget exhausted ({max_iter} Newton steps)"
+            except _Stop as stop:
+                reason = str(stop)
         if sol is None:  # no solution object: keep the initial plan so a plan is still returned
             plan = start
         else:

@@ -97,11 +97,11 @@ class Metric:
             self._R = riemann(self.G)
         return self._R
 
-    def split(self, step: int) -> list["Metric"]:
-        """The metrics of consecutive chunks of ``step`` trajectories (``torch.split``: one
-        concatenation in backward instead of a zero-filled gradient per slice)."""
-        n = -(-self.W.shape[0] // step)
-        if self.shared:
+    def split(self, step: int, n_chunks: int) -> list["Metric"]:
+        """The metrics of ``n_chunks`` consecutive chunks of ``step`` trajectories (``torch.split``:
+        one concatenation in backward instead of a zero-filled gradient per slice)."""
+        n = n_chunks
+        if self.shared:  # one matrix for every chunk (its own batch dim is 1, not B)
             return [self] * n
         parts = [self.W.split(step)]
         for t in (self._G, self._R):
@@ -128,7 +128,8 @@ def chunked(fn, X: Tensor, metric: Metric, *args, curvature: bool = False) -> Te
         metric.G  # build the tables once, the chunks slice them
     if curvature:
         metric.R
-    outs = [fn(x.contiguous(), m, *args) for x, m in zip(X.split(step, -1), metric.split(step))]
+    xs = X.split(step, -1)
+    outs = [fn(x.contiguous(), m, *args) for x, m in zip(xs, metric.split(step, len(xs)), strict=True)]
     return torch.cat(outs, 0)
 
 

@@ -6,7 +6,6 @@ import torch
 
 from se3gym.geometry import geodesic, metrics, se3
 from se3gym.solvers import Limits, SolveReport, optimize
-from se3gym.solvers._poly import z_from_plan
 from se3gym.trajectory import Boundary, TwistPolynomial, pose_error
 
 F64 = torch.float64

@@ -108,3 +108,22 @@ def test_float32_and_float64_keep_dtype(gen, dtype):
     for o in outs:
         assert o.dtype == dtype and bool(torch.isfinite(o).all())
     assert math.isclose(float(poly.T[1]), 2.0)
+
+
+def test_shared_metric_over_many_chunks_matches_per_trajectory():
+    """Regression: with one (6, 6) W shared by a batch larger than a kernel chunk, every chunk is
+    evaluated (not only the first)."""
+    import torch
+
+    from se3gym.geometry import metrics
+    from se3gym.trajectory import TwistPolynomial, jets
+
+    gen = torch.Generator().manual_seed(7)
+    B, M = 3 * jets.CHUNK_POINTS // 16 + 5, 16  # several chunks of trajectories x points
+    poly = TwistPolynomial.from_normalized(0.3 * torch.randn(B, 6, 7, generator=gen, dtype=torch.float64), 1.5)
+    W = metrics.sample("WCB", 1, generator=gen)[0]
+    t = torch.linspace(0.0, 1.5, M, dtype=torch.float64)
+    E = poly.el_residual(W, 3, t)
+    assert E.shape == (B, M, 6)
+    last = poly[B - 3:]
+    torch.testing.assert_close(E[B - 3:], last.el_residual(W, 3, t), rtol=1e-10, atol=1e-10)
