@@ -1,10 +1,11 @@
 """Shared output helpers for the benchmark runners: Markdown tables, JSON, machine info."""
 from __future__ import annotations
 
+from se3gym._io import atomic_write
+
 import json
 import os
 import platform
-import tempfile
 import time
 from pathlib import Path
 from typing import Any, Sequence
@@ -40,16 +41,7 @@ def machine_info() -> dict[str, Any]:
 
 def atomic_write_text(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` via a temporary file and rename, so readers never see half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, lambda f: f.write(text.encode()))
 
 
 def write_results(out_dir: Path, stem: str, payload: dict[str, Any], markdown: str) -> tuple[Path, Path]:

@@ -15,8 +15,8 @@ is a ``ValueError`` (``FileNotFoundError`` for a missing file) naming the file a
 """
 from __future__ import annotations
 
-import os
-import tempfile
+from se3gym._io import atomic_write
+
 from pathlib import Path
 
 import torch
@@ -29,20 +29,7 @@ FORMAT_VERSION = 1
 
 def atomic_save(obj: object, path: str | Path) -> Path:
     """``torch.save(obj)`` to ``path`` atomically (readers never see half a file)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return atomic_write(path, lambda f: torch.save(obj, f))
 
 
 def payload(gen: Generator, meta: dict | None = None) -> dict:

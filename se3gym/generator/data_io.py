@@ -18,10 +18,10 @@ and hidden ``.*.tmp`` leftovers, and a rerun skips shards whose header matches a
 """
 from __future__ import annotations
 
+from se3gym._io import atomic_write
+
 import hashlib
 import json
-import os
-import tempfile
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_all_start_methods, get_context
 from pathlib import Path
@@ -75,17 +75,7 @@ def _sha256(path: Path) -> str:
 def _atomic_write(path: Path, write) -> None:
     """``write(file)`` into a hidden temporary file in the same folder, then ``os.replace``:
     readers and an interrupted run never see half a file at ``path``."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, write)
 
 
 def _read_shard(path: Path) -> dict:
