@@ -59,7 +59,9 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
     add_common_args(parser, 30)
     parser.add_argument("--methods", default=",".join(METHODS), help="comma list of " + ", ".join(METHODS))
     parser.add_argument("--families", default="W0,WH,WB,WC,WCB", help="comma list of metric families")
-    parser.add_argument("--max-iter", type=int, default=100, help="iteration budget of the solvers (paper: 100)")
+    parser.add_argument("--max-iter", type=int, default=100, help="iteration budget of the baselines (paper: 100)")
+    parser.add_argument("--opt-max-iter", type=int, default=1000,
+                        help="SLSQP iteration budget of the reference optimizer rows (the yardstick is run to convergence)")
     parser.add_argument("--pinn-steps", type=int, default=1500, help="training steps of each BVP-NN instance")
     parser.add_argument("--n-steps", type=int, default=64, help="Magnus-4 steps of every terminal pose")
     parser.add_argument("--n-points", type=int, default=100, help="collocation points of EL residual and violation")
@@ -180,7 +182,8 @@ def run_family(gen, method: str, ps, T_ours, args) -> dict[str, list]:
         else:
             T = None if method == "opt-free" else float(T_ours[i])
             try:
-                poly, rep = _call(fn, bd[i], W[i], s, T, lim, args.max_iter, args.n_steps, args.pinn_steps)
+                budget = args.opt_max_iter if method in ("opt", "opt-free") else args.max_iter
+                poly, rep = _call(fn, bd[i], W[i], s, T, lim, budget, args.n_steps, args.pinn_steps)
                 ok, reason = bool(rep.success), rep.reason
             except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:  # a diverged solve is a failure
                 poly, ok, reason = None, False, f"raised {type(exc).__name__}: {exc}"
@@ -305,7 +308,7 @@ def run(args: argparse.Namespace) -> int:
     from se3gym.bench import plots
     from se3gym.generator.data import FAMILIES, PHASES
 
-    for name in ("n", "max_iter", "pinn_steps", "n_steps", "n_points", "threads", "workers"):
+    for name in ("n", "max_iter", "opt_max_iter", "pinn_steps", "n_steps", "n_points", "threads", "workers"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     methods = parse_list(args.methods, list(METHODS), "methods")
@@ -360,8 +363,8 @@ def run(args: argparse.Namespace) -> int:
     md = [f"# Benchmark comparison\n\nCommand: `{command_line('methods', args)}`\n\n"
           f"{args.n} problems per metric family (RR/RM/MM evenly), seed {args.seed}, "
           f"{args.n_steps} Magnus-4 steps and {args.n_points} collocation points for every method; fixed-T "
-          f"baselines use the generator's T; solver budget {args.max_iter} iterations (BVP-NN: {args.pinn_steps} "
-          f"training steps); solvers in {args.workers} "
+          f"baselines use the generator's T; baseline budget {args.max_iter} iterations (BVP-NN: {args.pinn_steps} "
+          f"training steps), reference optimizer {args.opt_max_iter} SLSQP iterations; solvers in {args.workers} "
           f"process(es). Mean (std) per problem.\n",
           "## All families\n", head, "\n## Per family\n", per_family]
     if "ours" in methods and "opt-free" in methods:

@@ -137,6 +137,21 @@ class _System:
         return t.numpy(), y.T.numpy()
 
 
+def _plan_of(sol, start: TwistPolynomial, b: Boundary, T: float, s: int, degree: int) -> tuple[TwistPolynomial, str]:
+    """The degree-n plan fitted to ``solve_bvp``'s solution, and why it could not be ("" if it could).
+
+    Without a solution object, or where the solution's twist is not finite on the fit grid (a
+    diverged Newton iterate can leave NaN or Inf in it), the initial plan is returned so a finite
+    plan always comes back; the caller reports the failure."""
+    if sol is None:
+        return start, ""
+    t = torch.linspace(0.0, T, FIT_POINTS, dtype=torch.float64)
+    xi = torch.from_numpy(np.asarray(sol(t.numpy()), dtype=np.float64)[:6].T.copy())
+    if not bool(torch.isfinite(xi).all()):
+        return start, "solve_bvp's solution is not finite (diverged); the initial plan is returned"
+    return _poly.fit(t / T, xi, b, T, s, degree), ""
+
+
 def bvp_opt(boundary: Boundary, W: Tensor, s: int = 3, T: float | Tensor | None = None, *,
             degree: int | None = None, max_nodes: int = 5000, max_iter: int = 100, tol: float = 1e-6,
             n_mesh: int = 65, n_steps: int = 128, pose_tol: float = 1e-6,
@@ -185,12 +200,9 @@ def bvp_opt(boundary: Boundary, W: Tensor, s: int = 3, T: float | Tensor | None 
                 ok, reason, sol = bool(res.success), f"solve_bvp: {res.message}", res.sol
             except _Stop as stop:
                 reason = str(stop)
-        if sol is None:  # no solution object: keep the initial plan so a plan is still returned
-            plan = start
-        else:
-            t = torch.linspace(0.0, Ti, FIT_POINTS, dtype=torch.float64)
-            xi = torch.from_numpy(sol(t.numpy())[:6].T.copy())
-            plan = _poly.fit(t / Ti, xi, b, Ti, s, degree)
+        plan, why = _plan_of(sol, start, b, Ti, s, degree)
+        if why:
+            ok, reason = False, f"{reason}; {why}" if reason else why
         fig = measure(plan, b, Wi, s, limits, n_steps=n_steps)
         if ok and not fig["pose_error"] <= pose_tol:
             ok, reason = False, f"{reason}; fitted plan pose error {fig['pose_error']:.3g} > {pose_tol:g}"

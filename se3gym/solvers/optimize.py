@@ -39,7 +39,7 @@ from se3gym.geometry import se3
 from se3gym.solvers import _common, _guess, _poly
 from se3gym.solvers._blas import blas_threads
 from se3gym.solvers.report import Limits, SolveReport, measure
-from se3gym.trajectory import T_EPS, Boundary, TwistPolynomial, complete_coefficients
+from se3gym.trajectory import T_EPS, T_MAX, Boundary, TwistPolynomial, complete_coefficients
 
 DEFAULT_ALPHA_T = 50.0  # the paper's example weight of the time term [energy units / s]
 N_T_CANDIDATES = 10     # durations tried for the initial guess (log-spaced, then a parabola step)
@@ -51,6 +51,7 @@ class _Problem:
     def __init__(self, b: Boundary, W: Tensor, s: int, degree: int, T_fixed, limits, alpha_t, n_steps, n_points):
         self.b, self.W, self.s, self.degree = b, W, s, degree
         self.T_fixed, self.limits, self.alpha_t, self.n_steps = T_fixed, limits, alpha_t, n_steps
+        self.T_max = limits.T_max if limits is not None else T_MAX
         self.g_inv = se3.inverse(b.relative())
         self.B, self.P = _poly.basis(degree, s, torch.float64)
         self.nf = self.B.shape[1]
@@ -67,7 +68,10 @@ class _Problem:
     # ---------------------------------------------------------------- the functions of x
     def split(self, x: Tensor) -> tuple[Tensor, Tensor]:
         z = x[: self.nz].reshape(6, self.nf)
-        T = torch.exp(x[self.nz]) if self.T_fixed is None else torch.tensor(self.T_fixed, dtype=torch.float64)
+        if self.T_fixed is not None:
+            return z, torch.tensor(self.T_fixed, dtype=torch.float64)
+        # exp(log T_max) can round above T_max (10.000000000000002): the clamp keeps T in bounds
+        T = torch.exp(x[self.nz]).clamp(T_EPS, self.T_max)
         return z, T
 
     def plan(self, x: Tensor) -> TwistPolynomial:

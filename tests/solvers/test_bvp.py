@@ -78,3 +78,20 @@ def test_bad_input(problem):
         bvp_opt(b, W, 3, -1.0)
     with pytest.raises(ValueError, match="max_iter"):
         bvp_opt(b, W, 3, 2.0, max_iter=0)
+
+
+def test_a_non_finite_solution_is_a_reported_failure_with_a_finite_plan(problem):
+    """A diverged solve_bvp can return a solution whose twist holds NaN: the fit must not raise
+    (it once did, 'coeffs contains NaN or Inf'); the initial plan comes back with the reason."""
+    from se3gym.solvers.bvp import _plan_of
+
+    b, W = problem
+    start = decoupled_guess(b, W, 2.5, 3, 12)
+    plan, why = _plan_of(lambda t: np.full((48, np.size(t)), np.nan), start, b, 2.5, 3, 12)
+    assert plan is start and "not finite" in why
+    plan, why = _plan_of(None, start, b, 2.5, 3, 12)
+    assert plan is start and why == ""
+    # a finite solution is fitted: the fit of the start's own twist reproduces the start
+    sol = lambda t: np.concatenate([start.twist(torch.as_tensor(t, dtype=F64)).T.numpy(), np.zeros((42, np.size(t)))])
+    plan, why = _plan_of(sol, start, b, 2.5, 3, 12)
+    assert why == "" and torch.allclose(plan.normalized, start.normalized, atol=1e-8)

@@ -199,3 +199,15 @@ def test_benchmark_sample_all_families_and_phases():
             assert rep.success, (fam, ph, rep.reason)
             assert rep.pose_error <= 1e-8 and rep.dyn_violation < 1e-9
             assert 0 < rep.T <= cfg.limits.T_max
+
+
+def test_free_T_never_exceeds_T_max():
+    """With a negligible time weight the optimum sits on the T_max bound; the returned plan's T must
+    be <= T_max exactly (the bound on the scaled variable once mapped back to 10.000000000000002)."""
+    from se3gym.solvers import Limits
+
+    lim = Limits(T_max=3.0)
+    g = se3.exp(torch.tensor([0.4, -0.2, 0.1, 0.6, 0.2, -0.3], dtype=F64))
+    plan, rep = optimize(Boundary(EYE, g), metrics.W0(1.0, 2.0, dtype=F64), 3, None, lim, alpha_t=1e-6, degree=8)
+    assert float(plan.T) <= lim.T_max and rep.T <= lim.T_max
+    assert rep.T == pytest.approx(lim.T_max, rel=1e-6)
