@@ -3,11 +3,10 @@ feasibility terms of the plan.
 
 * :func:`resolve_generator` turns ``"pretrained" | "stage1" | "stage2"``, a checkpoint path or a
   ``Generator`` into a ``Generator``.
-* :class:`Proposal` is the generator's raw output for one boundary: the free coefficients ``c_f``
-  (6, n_out) and the raw duration ``tau`` (the duration is ``T = duration(tau)``), plus what
-  :meth:`Generator.coefficients` needs to complete them. ``Proposal.plan(dc, dtau)`` adds residuals
-  and completes; with zero residuals it is exactly the plan ``Generator.plan(..., refine=...)``
-  returns (same operations on the same numbers).
+* :func:`propose` is :meth:`Generator.propose` for one segment: a
+  :class:`~se3gym.generator.plan.Proposal` with the free coefficients ``c_f`` (1, 6, n_out) and the
+  raw duration ``tau`` (1,); ``Proposal.plan(dc, dtau)`` adds residuals and completes, and with zero
+  residuals it is exactly the plan ``Generator.plan(..., refine=...)`` returns.
 * :func:`feasibility` measures the quadrotor terms of the fine-tuning on the SI plan: thrust-axis
   alignment, tilt, collective-thrust and rotor (moment) margins, peak body rate.
 """
@@ -21,7 +20,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from se3gym.trajectory import T_EPS, Boundary, TwistPolynomial, duration
+from se3gym.generator.plan import Proposal
+from se3gym.trajectory import Boundary
 
 __all__ = ["CHECKPOINTS", "Proposal", "feasibility", "propose", "resolve_generator"]
 
@@ -49,52 +49,12 @@ def resolve_generator(spec):
     return Generator.load(path).eval()
 
 
-@dataclass
-class Proposal:
-    """The generator's proposal for one problem (batch (1,), planning units).
-
-    Attributes:
-        c: (1, 6, n_out) free-coefficient head output [twist units] (refined if refinement ran).
-        tau: (1,) raw duration; T = duration(tau, T_EPS, limits.T_max) [s].
-        boundary: the (1,) planning-unit problem from I to g0^-1 gT.
-        log_g: (1, 6) log of the relative pose (the prior's input).
-    """
-
-    gen: object
-    c: Tensor
-    tau: Tensor
-    boundary: Boundary
-    log_g: Tensor
-
-    @property
-    def T(self) -> float:
-        return float(duration(self.tau, T_EPS, self.gen.cfg.limits.T_max)[0])
-
-    @torch.no_grad()
-    def plan(self, dc: Tensor | None = None, dtau: float = 0.0) -> TwistPolynomial:
-        """The completed plan with residuals ``dc`` (6, n_out) on c and ``dtau`` on tau; (unbatched,
-        planning units, from I)."""
-        c = self.c if dc is None else self.c + dc.to(self.c)
-        tau = self.tau + dtau if dtau else self.tau
-        T = duration(tau, T_EPS, self.gen.cfg.limits.T_max)
-        a = self.gen.coefficients(c, self.boundary, T, self.log_g)
-        return TwistPolynomial.from_normalized(a, T)[0]
-
-
 @torch.no_grad()
 def propose(gen, boundary: Boundary, W: Tensor, refine: bool = False) -> Proposal:
-    """The generator's raw outputs for a (1,)-batched boundary (planning units) and metric (1, 6, 6).
-
-    With ``refine`` the head output is Gauss-Newton refined as ``Generator.plan(refine=True)`` does.
-    """
-    out = gen.raw(boundary, W)
-    c = out["c"]
-    if refine:
-        from se3gym.generator.plan import _refine  # the refinement Generator.plan runs (no public hook)
-
-        res = _refine(gen, out, boundary, W, 1e-10, 10)
-        c = res.c.to(c.dtype)
-    return Proposal(gen=gen, c=c, tau=out["tau"], boundary=boundary, log_g=out["log_g"])
+    """:meth:`Generator.propose` for a (1,)-batched boundary (planning units) and metric (1, 6, 6),
+    without distribution warnings (the env reports its own feasibility terms); refinement as
+    ``se3gym fly`` runs it (10 Gauss-Newton iterations at most)."""
+    return gen.propose(boundary, W, refine=refine, max_iter=10, warn=False)
 
 
 def _angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -279,7 +279,7 @@ class SE3WaypointsEnv(gym.Env):
             else:
                 parts.append(np.zeros(6))
         p = self._proposal
-        parts += [p.c[0].reshape(-1).numpy(), [float(p.tau[0]), p.T]]
+        parts += [p.c[0].reshape(-1).numpy(), [float(p.tau[0]), float(p.T[0])]]
         obs = np.concatenate([np.asarray(q, dtype=float).reshape(-1) for q in parts])
         return np.clip(np.nan_to_num(obs, nan=0.0), -cfg.obs_clip, cfg.obs_clip).astype(np.float32)
 
@@ -325,14 +325,14 @@ class SE3WaypointsEnv(gym.Env):
         x_before = self.sim.state().position
         logs, feas, crash_reason = [], [], None
         try:
-            poly = self._proposal.plan(dc, dtau)
+            poly = self._proposal.plan(dc, dtau)[0]
             if cfg.replan_fraction is not None:
                 lg, fs = self._fly(restrict(poly, cfg.replan_fraction))
                 logs += lg
                 feas += fs
                 if not self.sim.crashed:
                     self._proposal = self._propose()
-                    poly = self._proposal.plan(dc, dtau)
+                    poly = self._proposal.plan(dc, dtau)[0]
             if not self.sim.crashed:
                 lg, fs = self._fly(poly)
                 logs += lg

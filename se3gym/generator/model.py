@@ -183,7 +183,8 @@ class Generator(nn.Module):
         log_g = f[..., 9:15]
         lim = self.cfg.limits
         if self.cfg.prior:
-            T_hint = lim.duration_hint(boundary.relative()).expand(tau_net.shape)
+            # log_g[..., :3] is the rotation vector of g0^-1 gT: its angle need not be recomputed
+            T_hint = lim.duration_hint(boundary.relative(), angle=log_g[..., :3].norm(dim=-1)).expand(tau_net.shape)
             tau = inverse_softplus((T_hint - T_EPS).clamp_min(1e-3)) + tau_net
         else:
             tau = tau_net
@@ -225,6 +226,14 @@ class Generator(nn.Module):
         from se3gym.generator.plan import plan
 
         return plan(self, boundary, W, refine=refine, return_info=return_info, **kw)
+
+    def propose(self, boundary: Boundary, W: Tensor, refine: bool = False, **kw):
+        """The network's free coefficients ``c`` and raw duration ``tau`` (optionally refined), as a
+        :class:`~se3gym.generator.plan.Proposal`: ``.c``, ``.tau``, ``.T``, ``.info`` and
+        ``.plan(dc, dtau)``, which with no residuals equals :meth:`plan` (same keywords)."""
+        from se3gym.generator.plan import propose
+
+        return propose(self, boundary, W, refine=refine, **kw)
 
     def distribution_flags(self, boundary: Boundary, W: Tensor) -> dict[str, Tensor]:
         """Masks of problems outside the training distribution (``plan.distribution_flags``)."""

@@ -10,6 +10,11 @@
    steps) drops to ``tol``; the boundary twist data stay exact (completion);
 4. returns the :class:`~se3gym.trajectory.TwistPolynomial` (plans start at I: left invariance),
    and with ``return_info=True`` also a :class:`PlanInfo`.
+
+``propose(gen, boundary, W, refine=False)`` (:meth:`Generator.propose`) stops one step earlier: it
+returns the network's free coefficients ``c`` and raw duration ``tau`` as a :class:`Proposal`, the
+handle for residual policies and for warm-starting solvers; ``Proposal.plan(dc, dtau)`` adds
+residuals and completes, and with none it is exactly the plan :func:`plan` returns.
 """
 from __future__ import annotations
 
@@ -24,7 +29,7 @@ from se3gym.geometry import metrics, se3
 from se3gym.geometry.metrics import check_metric
 from se3gym.generator.refine import gauss_newton
 from se3gym.solvers.report import BOUNDARY_SLACK
-from se3gym.trajectory import Boundary, TwistPolynomial, pose_error
+from se3gym.trajectory import T_EPS, Boundary, TwistPolynomial, duration, pose_error
 
 # feature slices of `model.features` checked by `distribution_flags`
 _GROUPS = {"relative_pose": slice(0, 15), "boundary_twists": slice(15, 39), "metric": slice(39, 60)}
@@ -132,48 +137,38 @@ def plan(gen, boundary: Boundary, W: Tensor, refine: bool = False, return_info: 
     Returns:
         ``TwistPolynomial`` (batch ``...``, the problem's dtype, from I), or ``(poly, PlanInfo)``.
     """
-    from se3gym.generator.model import features
-
     t0 = time.perf_counter()
-    batch = _check(boundary, W)
-    bd_f, W_f = _flatten(boundary, W, batch)
-    f = features(bd_f, W_f, gen.cfg.embed_delta)
-    flags = {k: m.reshape(batch) for k, m in distribution_flags(gen, bd_f, W_f, f).items()}
-    ood = torch.zeros(batch, dtype=torch.bool, device=W.device)
+    prop = _propose(gen, boundary, W, refine, tol, max_iter, warn, jacobian, measure=return_info)
+    poly = prop.plan()
+    if not return_info:
+        return poly
+    info = prop.info
+    info.T_at_max = poly.T >= gen.cfg.limits.T_max
+    info.finite = torch.isfinite(poly.normalized).all(-1).all(-1)
+    info.time_ms = 1e3 * (time.perf_counter() - t0)
+    return poly, info
+
+
+def _warn_ood(flags: dict, batch: torch.Size, device, warn: bool) -> Tensor:
+    """The union of the distribution flags; an :class:`OutOfDistributionWarning` if any is set."""
+    ood = torch.zeros(batch, dtype=torch.bool, device=device)
     for m in flags.values():
         ood = ood | m
     if warn and bool(ood.any()):
         names = [k for k, m in flags.items() if bool(m.any())]
         warnings.warn(f"{int(ood.sum())} of {ood.numel()} problems lie outside the generator's training "
                       f"distribution ({', '.join(names)}); the plans may be poor (see PlanInfo.flags)",
-                      OutOfDistributionWarning, stacklevel=3)
-    out = gen.raw(bd_f, W_f, f)
-    a = gen.coefficients(out["c"], bd_f, out["T"], out["log_g"])
-    poly = TwistPolynomial.from_normalized(a, out["T"])
-    B = W_f.shape[0]
-    if refine and B:
-        res = _refine(gen, out, bd_f, W_f, tol, max_iter, jacobian)
-        a = gen.coefficients(res.c.to(a.dtype), bd_f, out["T"], out["log_g"])
-        poly = TwistPolynomial.from_normalized(a, out["T"])
-        raw_err = res.initial_error.to(a.dtype)
-        err, iters, converged = res.pose_error.to(a.dtype), res.iterations, res.converged
-    elif return_info:
-        raw_err = pose_error(poly.end_pose(gen.cfg.n_steps), bd_f.relative(), W_f)
-        err, iters, converged = raw_err, torch.zeros(B, dtype=torch.int64), raw_err <= tol
-    poly = poly.reshape(batch)
-    if not return_info:
-        return poly
-    info = PlanInfo(raw_pose_error=raw_err.reshape(batch), pose_error=err.reshape(batch),
-                    iterations=iters.reshape(batch), converged=converged.reshape(batch), ood=ood,
-                    flags=flags, T_at_max=(poly.T >= gen.cfg.limits.T_max), refined=bool(refine),
-                    finite=torch.isfinite(poly.normalized).all(-1).all(-1),
-                    time_ms=1e3 * (time.perf_counter() - t0))
-    return poly, info
+                      OutOfDistributionWarning, stacklevel=4)
+    return ood
 
 
 def _flatten(bd: Boundary, W: Tensor, batch: torch.Size) -> tuple[Boundary, Tensor]:
     """Boundary and W broadcast to ``batch`` and flattened to one dim (B,)."""
     B = batch.numel()
+    if len(batch) == 1 and W.shape[:-2] == batch and all(
+            getattr(bd, k).shape[:1] == batch and getattr(bd, k).dim() == (3 if k in ("g0", "gT") else 2)
+            for k in ("g0", "gT", "xi0", "xiT", "dxi0", "dxiT")):
+        return bd, W  # already flat: no copy (and no second validation of the poses)
     fields = {}
     for k in ("g0", "gT", "xi0", "xiT", "dxi0", "dxiT"):
         v = getattr(bd, k)
@@ -197,3 +192,88 @@ def _refine(gen, out: dict, bd: Boundary, W: Tensor, tol: float, max_iter: int, 
     M = gen.coefficients(probe, bd64[:1], T64[:1].expand(n_c), log_g64[:1])[:, 0, :] - a0[:1, 0, :]
     return gauss_newton(a0, M, c64, T64, g_rel, W.to(f64), gen.cfg.n_steps, tol=tol, max_iter=max_iter,
                         jacobian=jacobian)
+
+
+@dataclass
+class Proposal:
+    """The generator's free coefficients and raw duration for a batch of problems (batch ``...``).
+
+    Attributes:
+        gen: the generator that made it (its ``coefficients`` completes ``c``).
+        c: (..., 6, n_out) free-coefficient head output, prior included [twist units]; refined when
+            the proposal was made with ``refine=True``.
+        tau: (...) raw duration; ``T = duration(tau, T_EPS, limits.T_max)`` [s].
+        boundary: the problems, from I to ``g0^-1 gT`` (batch ``...``).
+        log_g: (..., 6) log of the relative pose (the prior's input).
+        info: the :class:`PlanInfo` of the call (pose errors, refinement iterations, flags).
+    """
+
+    gen: object
+    c: Tensor
+    tau: Tensor
+    boundary: Boundary
+    log_g: Tensor
+    info: PlanInfo | None = None
+
+    @property
+    def T(self) -> Tensor:
+        """(...) durations [s]."""
+        return duration(self.tau, T_EPS, self.gen.cfg.limits.T_max)
+
+    @torch.no_grad()
+    def plan(self, dc: Tensor | None = None, dtau: Tensor | float = 0.0) -> TwistPolynomial:
+        """The completed plan (batch ``...``, from I) with residuals ``dc`` (broadcast to ``c``) on
+        the coefficients and ``dtau`` on the raw duration; boundary twist data stay exact."""
+        c = self.c if dc is None else self.c + torch.as_tensor(dc).to(self.c)
+        tau = self.tau + dtau
+        T = duration(tau, T_EPS, self.gen.cfg.limits.T_max)
+        return TwistPolynomial.from_normalized(self.gen.coefficients(c, self.boundary, T, self.log_g), T)
+
+
+@torch.no_grad()
+def propose(gen, boundary: Boundary, W: Tensor, refine: bool = False, *, tol: float = 1e-10,
+            max_iter: int = 20, warn: bool = True, jacobian: str = "linearized") -> Proposal:
+    """The network's ``(c, tau)`` for a batch of problems, as a :class:`Proposal`.
+
+    The same checks, distribution flags and (with ``refine``) the same Gauss-Newton refinement of
+    ``c`` as :func:`plan`, which takes the same arguments; ``propose(...).plan()`` equals
+    ``plan(...)``. The proposal's batch is the broadcast of ``boundary`` and ``W``.
+    """
+    return _propose(gen, boundary, W, refine, tol, max_iter, warn, jacobian, measure=True)
+
+
+def _propose(gen, boundary: Boundary, W: Tensor, refine: bool, tol: float, max_iter: int, warn: bool,
+             jacobian: str, measure: bool) -> Proposal:
+    """:func:`propose`; with ``measure=False`` and no refinement the raw pose error is not
+    integrated and ``info`` is None (what :func:`plan` without ``return_info`` needs)."""
+    from se3gym.generator.model import features
+
+    t0 = time.perf_counter()
+    batch = _check(boundary, W)
+    bd_f, W_f = _flatten(boundary, W, batch)
+    f = features(bd_f, W_f, gen.cfg.embed_delta)
+    flags = {k: m.reshape(batch) for k, m in distribution_flags(gen, bd_f, W_f, f).items()}
+    ood = _warn_ood(flags, batch, W.device, warn)
+    out = gen.raw(bd_f, W_f, f)
+    c, B, info = out["c"], W_f.shape[0], None
+    errors = None
+    if refine and B:
+        res = _refine(gen, out, bd_f, W_f, tol, max_iter, jacobian)
+        c = res.c.to(c.dtype)
+        errors = res.initial_error.to(c.dtype), res.pose_error.to(c.dtype), res.iterations, res.converged
+    elif measure:
+        poly = TwistPolynomial.from_normalized(gen.coefficients(c, bd_f, out["T"], out["log_g"]), out["T"])
+        raw_err = pose_error(poly.end_pose(gen.cfg.n_steps), bd_f.relative(), W_f)
+        errors = raw_err, raw_err, torch.zeros(B, dtype=torch.int64), raw_err <= tol
+    T = out["T"].reshape(batch)
+    if errors is not None:
+        raw_err, err, iters, converged = (x.reshape(batch) for x in errors)
+        info = PlanInfo(raw_pose_error=raw_err, pose_error=err, iterations=iters, converged=converged, ood=ood,
+                        flags=flags, T_at_max=T >= gen.cfg.limits.T_max, refined=bool(refine),
+                        finite=torch.isfinite(c).all(-1).all(-1).reshape(batch) & torch.isfinite(T),
+                        time_ms=1e3 * (time.perf_counter() - t0))
+    fields = [getattr(bd_f, k).reshape(batch + getattr(bd_f, k).shape[1:]) for k in ("xi0", "xiT", "dxi0", "dxiT")]
+    eye = torch.eye(4, dtype=bd_f.dtype, device=W.device).expand(batch + (4, 4))
+    rel = Boundary(eye, bd_f.relative().reshape(batch + (4, 4)), *fields)
+    return Proposal(gen=gen, c=c.reshape(batch + c.shape[1:]), tau=out["tau"].reshape(batch), boundary=rel,
+                    log_g=out["log_g"].reshape(batch + (6,)), info=info)

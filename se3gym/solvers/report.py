@@ -106,7 +106,7 @@ class Limits:
             raise ValueError("violation needs at least one twist derivative")
         return total
 
-    def duration_hint(self, g: Tensor) -> Tensor:
+    def duration_hint(self, g: Tensor, angle: Tensor | None = None) -> Tensor:
         """Heuristic duration of a rest-to-rest move by the relative pose ``g`` [s].
 
         The shortest T for which the rest-to-rest quintic over the rotation angle and over the
@@ -114,11 +114,13 @@ class Limits:
 
         Args:
             g: (..., 4, 4) relative pose ``g0^-1 gT``.
+            angle: (...) its rotation angle [rad] if already known (``|log R|``), else computed.
 
         Returns:
             (...) duration [s].
         """
-        angle = so3.log(g[..., :3, :3], check=False).norm(dim=-1)
+        if angle is None:
+            angle = so3.log(g[..., :3, :3], check=False).norm(dim=-1)
         dist = g[..., :3, 3].norm(dim=-1)
         w0, v0 = self.bounds(0)
         w1, v1 = self.bounds(1)

@@ -83,7 +83,7 @@ def test_zero_action_flies_the_generator_plan_exactly(tiny):
     env.reset(seed=5)
     bd, W = env._proposal.boundary, env.W
     expected = tiny.plan(bd, W)[0]  # Generator.plan, refine=False
-    torch.testing.assert_close(env._proposal.plan().normalized, expected.normalized, rtol=0, atol=0)
+    torch.testing.assert_close(env._proposal.plan()[0].normalized, expected.normalized, rtol=0, atol=0)
     g0 = env._pose()
     ref = reference_from_twist(env.units.poly_from_planning(expected), g0, env.cfg.plan_dt)
     env.step(np.zeros(env.action_space.shape, dtype=np.float32))
@@ -91,15 +91,15 @@ def test_zero_action_flies_the_generator_plan_exactly(tiny):
     grid = ref.resample(ref.t[0] + env.cfg.dt_control * np.arange(len(log)))
     np.testing.assert_array_equal(log.ref_position, grid.x)
     # a nonzero residual changes the plan
-    assert not torch.equal(env._proposal.plan(torch.full((6, env.n_out), 0.1)).normalized,
-                           env._proposal.plan().normalized)
+    assert not torch.equal(env._proposal.plan(torch.full((6, env.n_out), 0.1))[0].normalized,
+                           env._proposal.plan()[0].normalized)
 
 
 def test_refined_proposal_matches_generator_plan(tiny):
     env = make(tiny, refine=True)
     env.reset(seed=2)
     expected = tiny.plan(env._proposal.boundary, env.W, refine=True)[0]
-    torch.testing.assert_close(env._proposal.plan().normalized, expected.normalized, rtol=0, atol=0)
+    torch.testing.assert_close(env._proposal.plan()[0].normalized, expected.normalized, rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("bad, msg", [
@@ -253,7 +253,7 @@ def test_plan_reaches_a_pure_translation_waypoint_in_one_segment(tiny):
     env = make(tiny)
     course = {"start": {"position": [0.0, 0.0, 1.0]}, "waypoints": [{"position": [0.4, -0.2, 1.1], "yaw": 0.0}]}
     env.reset(seed=0, options={"course": course})
-    poly = env.units.poly_from_planning(env._proposal.plan())
+    poly = env.units.poly_from_planning(env._proposal.plan()[0])
     end = env._pose() @ poly.end_pose(256).numpy()
     np.testing.assert_allclose(end[:3, 3], [0.4, -0.2, 1.1], atol=0.02)
     _, _, term, _, info = env.step(np.zeros(env.action_space.shape, dtype=np.float32))

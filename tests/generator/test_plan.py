@@ -80,3 +80,35 @@ def test_bad_input_raises(model, bad, msg):
     ps = problems("W0", "RR", 4)
     with pytest.raises(ValueError, match=msg):
         model.plan(*bad(ps))
+
+
+@pytest.mark.parametrize("refine", [False, True])
+def test_propose_is_the_plan_before_completion(model, refine):
+    """Generator.propose returns (c, tau) whose completion is exactly Generator.plan's output; the
+    residual hook changes the plan but keeps the boundary twist data exact."""
+    ps = problems("WC", "MM", 3, seed=11)
+    bd = ps.boundary()
+    prop = model.propose(bd, ps.W, refine=refine, warn=False)
+    n_out = model.cfg.network.n_out
+    assert prop.c.shape == (3, 6, n_out) and prop.tau.shape == (3,) and prop.T.shape == (3,)
+    expected, info = model.plan(bd, ps.W, refine=refine, return_info=True, warn=False)
+    torch.testing.assert_close(prop.plan().normalized, expected.normalized, rtol=0, atol=0)
+    torch.testing.assert_close(prop.T, expected.T, rtol=0, atol=0)
+    torch.testing.assert_close(prop.info.pose_error, info.pose_error, rtol=0, atol=0)
+    assert prop.info.refined is refine and bool(prop.info.finite.all())
+    if refine:
+        assert bool(prop.info.converged.all()) and int(prop.info.iterations.max()) >= 1
+    moved = prop.plan(torch.full((6, n_out), 0.05), dtau=0.1)
+    assert not torch.allclose(moved.normalized, expected.normalized) and bool((moved.T > expected.T).all())
+    for order, end in ((0, "start"), (0, "end"), (1, "start"), (1, "end")):
+        tau = torch.tensor([0.0 if end == "start" else 1.0], dtype=moved.dtype)
+        got = moved.twist(tau=tau, order=order)[:, 0]
+        torch.testing.assert_close(got, bd.derivative(order, end).expand_as(got), rtol=1e-5, atol=1e-5)
+
+
+def test_propose_rejects_bad_input(model):
+    ps = problems("W0", "RR", 2)
+    with pytest.raises(ValueError, match="boundary must be"):
+        model.propose("not a boundary", ps.W)
+    with pytest.raises(ValueError, match="do not broadcast"):
+        model.propose(ps.boundary(), ps.W[:1].expand(3, 6, 6))
