@@ -216,7 +216,7 @@ class Generator(nn.Module):
 
     # ------------------------------------------------------------------ inference and files
 
-    def plan(self, boundary: Boundary, W: Tensor, refine: bool = False, return_info: bool = False, **kw):
+    def plan(self, boundary: Boundary, W: Tensor, refine: bool | str = False, return_info: bool = False, **kw):
         """Batched plans from I to ``g0^-1 gT``: a ``TwistPolynomial`` (or ``(poly, PlanInfo)``).
 
         See :func:`se3gym.generator.plan.plan` (``tol``, ``max_iter``, ``warn`` keywords). With
@@ -227,7 +227,7 @@ class Generator(nn.Module):
 
         return plan(self, boundary, W, refine=refine, return_info=return_info, **kw)
 
-    def propose(self, boundary: Boundary, W: Tensor, refine: bool = False, **kw):
+    def propose(self, boundary: Boundary, W: Tensor, refine: bool | str = False, **kw):
         """The network's free coefficients ``c`` and raw duration ``tau`` (optionally refined), as a
         :class:`~se3gym.generator.plan.Proposal`: ``.c``, ``.tau``, ``.T``, ``.info`` and
         ``.plan(dc, dtau)``, which with no residuals equals :meth:`plan` (same keywords)."""

@@ -5,9 +5,12 @@
 1. checks the inputs (``ValueError`` naming what is wrong) and flags problems outside the training
    distribution (:func:`distribution_flags`), with an :class:`OutOfDistributionWarning`;
 2. runs the network without gradients (its weights in their dtype, the plan in the problem's);
-3. with ``refine=True``, runs :func:`se3gym.generator.refine.gauss_newton` in float64 on the head
-   output so the terminal pose error ``|log(gT^-1 g_hat_T)|_W^2`` (Magnus-4, ``cfg.n_steps``
-   steps) drops to ``tol``; the boundary twist data stay exact (completion);
+3. with ``refine=True`` (or ``"pose"``), runs :func:`se3gym.generator.refine.gauss_newton` in
+   float64 on the head output so the terminal pose error ``|log(gT^-1 g_hat_T)|_W^2`` (Magnus-4,
+   ``cfg.n_steps`` steps) drops to ``tol``; the boundary twist data stay exact (completion). With
+   ``refine="energy"`` :func:`se3gym.generator.polish.polish_energy` first lowers the energy
+   ``J_s`` at the network's duration with the pose held (``polish_iterations`` constrained
+   Gauss-Newton steps), then the pose is refined as before;
 4. returns the :class:`~se3gym.trajectory.TwistPolynomial` (plans start at I: left invariance),
    and with ``return_info=True`` also a :class:`PlanInfo`.
 
@@ -30,6 +33,8 @@ from se3gym.geometry.metrics import check_metric
 from se3gym.generator.refine import gauss_newton
 from se3gym.solvers.report import BOUNDARY_SLACK
 from se3gym.trajectory import T_EPS, Boundary, TwistPolynomial, duration, pose_error
+
+POLISH_ITERATIONS = 10  # constrained Gauss-Newton steps of refine="energy"
 
 # feature slices of `model.features` checked by `distribution_flags`
 _GROUPS = {"relative_pose": slice(0, 15), "boundary_twists": slice(15, 39), "metric": slice(39, 60)}
@@ -54,6 +59,7 @@ class PlanInfo:
         T_at_max: (...) bool, the duration hit ``T_max``.
         finite: (...) bool, every coefficient finite.
         refined: whether refinement ran.
+        polished: whether the energy polish ran (``refine="energy"``).
         time_ms: wall-clock time of the whole call [ms].
     """
 
@@ -66,6 +72,7 @@ class PlanInfo:
     T_at_max: Tensor | None = None
     finite: Tensor | None = None
     refined: bool = False
+    polished: bool = False
     time_ms: float = 0.0
 
     @property
@@ -119,26 +126,31 @@ def _check(boundary: Boundary, W: Tensor) -> torch.Size:
 
 
 @torch.no_grad()
-def plan(gen, boundary: Boundary, W: Tensor, refine: bool = False, return_info: bool = False, *,
-         tol: float = 1e-10, max_iter: int = 20, warn: bool = True, jacobian: str = "linearized"):
+def plan(gen, boundary: Boundary, W: Tensor, refine: bool | str = False, return_info: bool = False, *,
+         tol: float = 1e-10, max_iter: int = 20, warn: bool = True, jacobian: str = "linearized",
+         polish_iterations: int | None = None):
     """Plan trajectories for a batch of problems (see the module docstring).
 
     Args:
         gen: a :class:`~se3gym.generator.Generator`.
         boundary: :class:`Boundary` with batch shape ``...`` (float32 or float64).
         W: (..., 6, 6) or (6, 6) SPD metric, same dtype.
-        refine: run Gauss-Newton refinement of the terminal pose.
+        refine: ``False``; ``True`` or ``"pose"``: Gauss-Newton refinement of the terminal pose;
+            ``"energy"``: the energy polish at fixed T, then the pose refinement.
         return_info: also return a :class:`PlanInfo`.
         tol: refinement target for ``|log(gT^-1 g_hat_T)|_W^2``.
         max_iter: refinement iteration limit.
         warn: emit an :class:`OutOfDistributionWarning` when a problem is flagged.
         jacobian: refinement Jacobian, ``"linearized"`` (fast) or ``"autograd"`` (exact, slow).
+        polish_iterations: constrained Gauss-Newton steps of ``refine="energy"`` (default
+            :data:`POLISH_ITERATIONS`).
 
     Returns:
         ``TwistPolynomial`` (batch ``...``, the problem's dtype, from I), or ``(poly, PlanInfo)``.
     """
     t0 = time.perf_counter()
-    prop = _propose(gen, boundary, W, refine, tol, max_iter, warn, jacobian, measure=return_info)
+    prop = _propose(gen, boundary, W, refine, tol, max_iter, warn, jacobian, measure=return_info,
+                    polish_iterations=polish_iterations)
     poly = prop.plan()
     if not return_info:
         return poly
@@ -177,8 +189,9 @@ def _flatten(bd: Boundary, W: Tensor, batch: torch.Size) -> tuple[Boundary, Tens
     return Boundary(**fields), W.expand(batch + (6, 6)).reshape(B, 6, 6)
 
 
-def _refine(gen, out: dict, bd: Boundary, W: Tensor, tol: float, max_iter: int, jacobian: str = "linearized"):
-    """Gauss-Newton on the head output ``c`` in float64 (see :mod:`se3gym.generator.refine`)."""
+def _setup64(gen, out: dict, bd: Boundary) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Float64 ``(a0, M, c, T, g_rel)`` of the head output: ``a = a0 + c @ M`` (completion is affine
+    in ``c``), ``g_rel`` the re-orthonormalised goal relative to the start."""
     f64 = torch.float64
     g_rel = se3.exp(se3.log(bd.relative().to(f64), check=False))  # re-orthonormalised in float64
     eye = torch.eye(4, dtype=f64).expand_as(g_rel)
@@ -190,8 +203,25 @@ def _refine(gen, out: dict, bd: Boundary, W: Tensor, tol: float, max_iter: int, 
     probe = torch.zeros(n_c, 6, n_c, dtype=f64)
     probe[:, 0, :] = torch.eye(n_c, dtype=f64)
     M = gen.coefficients(probe, bd64[:1], T64[:1].expand(n_c), log_g64[:1])[:, 0, :] - a0[:1, 0, :]
-    return gauss_newton(a0, M, c64, T64, g_rel, W.to(f64), gen.cfg.n_steps, tol=tol, max_iter=max_iter,
-                        jacobian=jacobian)
+    return a0, M, c64, T64, g_rel
+
+
+def _refine(gen, out: dict, bd: Boundary, W: Tensor, tol: float, max_iter: int, jacobian: str = "linearized",
+            polish_iterations: int = 0):
+    """Gauss-Newton on the head output ``c`` in float64 (see :mod:`se3gym.generator.refine`), after
+    ``polish_iterations`` energy-polish steps (:mod:`se3gym.generator.polish`) if > 0."""
+    a0, M, c64, T64, g_rel = _setup64(gen, out, bd)
+    W64 = W.to(torch.float64)
+    e0 = None
+    if polish_iterations > 0:
+        from se3gym.generator.polish import polish_energy
+
+        e0 = pose_error(TwistPolynomial.from_normalized(a0 + c64 @ M, T64).end_pose(gen.cfg.n_steps), g_rel, W64)
+        c64 = polish_energy(a0, M, c64, T64, g_rel, W64, gen.cfg.s, gen.cfg.n_steps, iterations=polish_iterations).c
+    res = gauss_newton(a0, M, c64, T64, g_rel, W64, gen.cfg.n_steps, tol=tol, max_iter=max_iter, jacobian=jacobian)
+    if e0 is not None:
+        res.initial_error = e0  # the network's own pose error, before the polish moved it
+    return res
 
 
 @dataclass
@@ -231,24 +261,40 @@ class Proposal:
 
 
 @torch.no_grad()
-def propose(gen, boundary: Boundary, W: Tensor, refine: bool = False, *, tol: float = 1e-10,
-            max_iter: int = 20, warn: bool = True, jacobian: str = "linearized") -> Proposal:
+def propose(gen, boundary: Boundary, W: Tensor, refine: bool | str = False, *, tol: float = 1e-10,
+            max_iter: int = 20, warn: bool = True, jacobian: str = "linearized",
+            polish_iterations: int | None = None) -> Proposal:
     """The network's ``(c, tau)`` for a batch of problems, as a :class:`Proposal`.
 
     The same checks, distribution flags and (with ``refine``) the same Gauss-Newton refinement of
     ``c`` as :func:`plan`, which takes the same arguments; ``propose(...).plan()`` equals
     ``plan(...)``. The proposal's batch is the broadcast of ``boundary`` and ``W``.
     """
-    return _propose(gen, boundary, W, refine, tol, max_iter, warn, jacobian, measure=True)
+    return _propose(gen, boundary, W, refine, tol, max_iter, warn, jacobian, measure=True,
+                    polish_iterations=polish_iterations)
 
 
-def _propose(gen, boundary: Boundary, W: Tensor, refine: bool, tol: float, max_iter: int, warn: bool,
-             jacobian: str, measure: bool) -> Proposal:
+def _refine_mode(refine) -> str | None:
+    if refine is False or refine is None:
+        return None
+    if refine is True or refine == "pose":
+        return "pose"
+    if refine == "energy":
+        return "energy"
+    raise ValueError(f"refine must be False, True, 'pose' or 'energy', got {refine!r}")
+
+
+def _propose(gen, boundary: Boundary, W: Tensor, refine, tol: float, max_iter: int, warn: bool,
+             jacobian: str, measure: bool, polish_iterations: int | None = None) -> Proposal:
     """:func:`propose`; with ``measure=False`` and no refinement the raw pose error is not
     integrated and ``info`` is None (what :func:`plan` without ``return_info`` needs)."""
     from se3gym.generator.model import features
 
     t0 = time.perf_counter()
+    mode = _refine_mode(refine)
+    n_polish = POLISH_ITERATIONS if polish_iterations is None else polish_iterations
+    if not isinstance(n_polish, int) or isinstance(n_polish, bool) or n_polish < 1:
+        raise ValueError(f"polish_iterations must be an int >= 1, got {polish_iterations!r}")
     batch = _check(boundary, W)
     bd_f, W_f = _flatten(boundary, W, batch)
     f = features(bd_f, W_f, gen.cfg.embed_delta)
@@ -257,8 +303,9 @@ def _propose(gen, boundary: Boundary, W: Tensor, refine: bool, tol: float, max_i
     out = gen.raw(bd_f, W_f, f)
     c, B, info = out["c"], W_f.shape[0], None
     errors = None
-    if refine and B:
-        res = _refine(gen, out, bd_f, W_f, tol, max_iter, jacobian)
+    if mode and B:
+        res = _refine(gen, out, bd_f, W_f, tol, max_iter, jacobian,
+                      polish_iterations=n_polish if mode == "energy" else 0)
         c = res.c.to(c.dtype)
         errors = res.initial_error.to(c.dtype), res.pose_error.to(c.dtype), res.iterations, res.converged
     elif measure:
@@ -269,7 +316,8 @@ def _propose(gen, boundary: Boundary, W: Tensor, refine: bool, tol: float, max_i
     if errors is not None:
         raw_err, err, iters, converged = (x.reshape(batch) for x in errors)
         info = PlanInfo(raw_pose_error=raw_err, pose_error=err, iterations=iters, converged=converged, ood=ood,
-                        flags=flags, T_at_max=T >= gen.cfg.limits.T_max, refined=bool(refine),
+                        flags=flags, T_at_max=T >= gen.cfg.limits.T_max, refined=mode is not None,
+                        polished=mode == "energy",
                         finite=torch.isfinite(c).all(-1).all(-1).reshape(batch) & torch.isfinite(T),
                         time_ms=1e3 * (time.perf_counter() - t0))
     fields = [getattr(bd_f, k).reshape(batch + getattr(bd_f, k).shape[1:]) for k in ("xi0", "xiT", "dxi0", "dxiT")]

@@ -66,6 +66,26 @@ def _simpson(n: int, dtype: torch.dtype) -> Tensor:
     return w / n
 
 
+def pose_jacobian(a: Tensor, T: Tensor, g_inv: Tensor, n_steps: int, M: Tensor,
+                  with_jacobian: bool = True) -> tuple[Tensor, Tensor | None]:
+    """Pose residual ``r = log(g_target^-1 g_hat_T)`` (b, 6) of normalised coefficients ``a``
+    (b, 6, n+1) and, with ``with_jacobian``, its linearised Jacobian (b, 6, 6 n_c) in the head
+    output ``c`` (``a = a0 + c M``; module docstring). ``g_inv``: (b, 4, 4) inverse goals."""
+    poly = TwistPolynomial.from_normalized(a, T)
+    if not with_jacobian:
+        return se3.log(g_inv @ poly.end_pose(n_steps), check=False), None
+    n1 = M.shape[1]
+    u = torch.arange(n_steps + 1, dtype=M.dtype) / n_steps
+    phi = (u[:, None] ** torch.arange(n1, dtype=M.dtype)) @ M.T  # (N+1, n_c): basis functions at grid
+    wq = _simpson(n_steps, M.dtype)
+    G = poly.poses(n_steps)  # (b, N+1, 4, 4)
+    r = se3.log(g_inv @ G[:, -1], check=False)
+    A = Ad(se3.inverse(G[:, -1:]) @ G)  # (b, N+1, 6, 6)
+    J_eta = torch.einsum("q,bqik,qj->bikj", wq, A, phi) * T[:, None, None, None]  # (b, 6, 6, n_c)
+    Jr_inv = torch.linalg.inv(se3.left_jacobian(-r))
+    return r, torch.einsum("bij,bjkl->bikl", Jr_inv, J_eta).reshape(a.shape[0], 6, -1)
+
+
 def gauss_newton(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor, W: Tensor, n_steps: int, *,
                  tol: float = 1e-10, max_iter: int = 10, mu0: float = 1e-9,
                  jacobian: str = "linearized") -> RefineResult:
@@ -91,10 +111,6 @@ def gauss_newton(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor,
         raise ValueError(f"jacobian must be 'linearized' or 'autograd', got {jacobian!r}")
     g_inv = se3.inverse(g_target)
     Winv = torch.linalg.inv(W)
-    n1 = M.shape[1]
-    u = torch.arange(n_steps + 1, dtype=M.dtype) / n_steps
-    phi = (u[:, None] ** torch.arange(n1, dtype=M.dtype)) @ M.T  # (N+1, n_c): basis functions at grid
-    wq = _simpson(n_steps, M.dtype)
 
     def plan(c: Tensor, idx: Tensor) -> TwistPolynomial:
         return TwistPolynomial.from_normalized(a0[idx] + c @ M, T[idx])
@@ -106,12 +122,7 @@ def gauss_newton(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor,
         return (r * (W[idx] @ r.unsqueeze(-1)).squeeze(-1)).sum(-1)
 
     def jac_linearized(c: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
-        G = plan(c, idx).poses(n_steps)  # (b, N+1, 4, 4)
-        r = se3.log(g_inv[idx] @ G[:, -1], check=False)
-        A = Ad(se3.inverse(G[:, -1:]) @ G)  # (b, N+1, 6, 6)
-        J_eta = torch.einsum("q,bqik,qj->bikj", wq, A, phi) * T[idx][:, None, None, None]  # (b, 6, 6, n_c)
-        Jr_inv = torch.linalg.inv(se3.left_jacobian(-r))
-        return r, torch.einsum("bij,bjkl->bikl", Jr_inv, J_eta).reshape(len(idx), 6, -1)
+        return pose_jacobian(a0[idx] + c @ M, T[idx], g_inv[idx], n_steps, M)
 
     def jac_autograd(c: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
         with torch.enable_grad():

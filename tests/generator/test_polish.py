@@ -1,0 +1,85 @@
+"""Energy polish (refine="energy"): the least-squares form is the energy, its Jacobian is right, it
+lowers J_s at fixed T with the pose and boundary data held, and an optimum is its fixed point."""
+import pytest
+import torch
+
+from se3gym.generator.plan import _setup64
+from se3gym.generator.polish import _residuals, polish_energy
+from se3gym.solvers import optimize
+from se3gym.trajectory import TwistPolynomial
+from se3gym.trajectory.jets import gauss_legendre
+
+from _gen_helpers import problems, tiny_model
+
+F64 = torch.float64
+
+
+@pytest.fixture(scope="module")
+def model():
+    return tiny_model(perturb=0.05)
+
+
+def _setup(model, ps):
+    bd = ps.boundary()
+    with torch.no_grad():
+        out = model.raw(bd, ps.W)
+        return (bd,) + _setup64(model, out, bd)
+
+
+def test_residual_form_is_the_energy_and_its_derivative_is_exact(model):
+    ps = problems("WCB", "MM", 3, seed=4)
+    bd, a0, M, c, T, g = _setup(model, ps)
+    a = (a0 + c @ M).detach()
+    nodes, w = gauss_legendre(3 * 12 + 1, F64)
+    L = torch.linalg.cholesky(ps.W)
+    R = _residuals(a, T, L, 3, nodes, w.sqrt())
+    J = TwistPolynomial.from_normalized(a, T).energy(ps.W, 3)
+    torch.testing.assert_close(R.square().sum(-1), J, rtol=1e-12, atol=0)
+    # the gradient of |R|^2 (reverse mode through the jets) against a central difference
+    da = torch.randn(a.shape, generator=torch.Generator().manual_seed(0), dtype=F64)
+    x = a.clone().requires_grad_(True)
+    (grad,) = torch.autograd.grad(_residuals(x, T, L, 3, nodes, w.sqrt()).square().sum(), x)
+    h = 1e-6
+    fd = (_residuals(a + h * da, T, L, 3, nodes, w.sqrt()).square().sum()
+          - _residuals(a - h * da, T, L, 3, nodes, w.sqrt()).square().sum()) / (2 * h)
+    assert float((grad * da).sum()) == pytest.approx(float(fd), rel=1e-6)
+
+
+@pytest.mark.parametrize("family", ["WB", "WCB"])
+def test_energy_refinement_lowers_the_energy_and_keeps_the_constraints(model, family):
+    ps = problems(family, "RM", 4, seed=2)
+    bd = ps.boundary()
+    pose_only, info_p = model.plan(bd, ps.W, refine=True, return_info=True, warn=False)
+    polished, info_e = model.plan(bd, ps.W, refine="energy", return_info=True, warn=False)
+    assert info_e.polished and info_e.refined and not info_p.polished
+    torch.testing.assert_close(polished.T, pose_only.T, rtol=0, atol=0)  # T is not changed
+    assert bool(info_e.converged.all()) and float(info_e.pose_error.max()) <= 1e-10
+    torch.testing.assert_close(info_e.raw_pose_error, info_p.raw_pose_error)  # the network's own error
+    J_p, J_e = pose_only.energy(ps.W, 3), polished.energy(ps.W, 3)
+    assert bool((J_e <= J_p * (1 + 1e-9)).all()) and float((J_e / J_p).mean()) < 0.9
+    for order, end in ((0, "start"), (0, "end"), (1, "start"), (1, "end")):
+        tau = torch.tensor([0.0 if end == "start" else 1.0], dtype=F64)
+        torch.testing.assert_close(polished.twist(tau=tau, order=order)[:, 0], bd.derivative(order, end),
+                                   rtol=1e-9, atol=1e-9)
+
+
+def test_an_optimum_is_a_fixed_point(model):
+    """From the reference optimizer's fixed-T, limit-free optimum the polish cannot lower J_3."""
+    ps = problems("WH", "MM", 1, seed=7)
+    bd, a0, M, c_net, T, g = _setup(model, ps)
+    opt, rep = optimize(bd[0], ps.W[0], 3, float(T[0]), None, degree=12)
+    assert rep.success
+    # the optimum in the generator's coordinates: a = a0 + c M (M has full row rank)
+    c = torch.linalg.lstsq(M.T, (opt.normalized - a0[0]).transpose(-1, -2)).solution.transpose(-1, -2)[None]
+    torch.testing.assert_close(a0 + c @ M, opt.normalized[None], rtol=0, atol=1e-9)
+    res = polish_energy(a0, M, c, T, g, ps.W, 3, 128, iterations=4)
+    assert float(res.energy[0]) >= rep.energy * (1 - 1e-6)
+    assert float(res.energy[0]) <= rep.energy * (1 + 1e-6)
+
+
+def test_bad_refine_arguments(model):
+    ps = problems("W0", "RR", 2)
+    with pytest.raises(ValueError, match="refine must be"):
+        model.plan(ps.boundary(), ps.W, refine="fast")
+    with pytest.raises(ValueError, match="polish_iterations"):
+        model.plan(ps.boundary(), ps.W, refine="energy", polish_iterations=0)
