@@ -36,7 +36,8 @@ import numpy as np
 
 from se3gym.bench.common import RESULTS_DIR, machine_info, markdown_table, write_results
 
-METHODS = {"ours": "Ours", "refine": "Ours + refinement", "opt": "Reference optimizer",
+METHODS = {"ours": "Ours", "refine": "Ours + refinement", "polish": "Ours + energy refinement",
+           "opt": "Reference optimizer",
            "opt-free": "Reference optimizer (free T)", "bvp": "BVP-Opt", "pinn": "BVP-NN"}
 SOLVER_FUNCS = {"opt": "optimize", "opt-free": "optimize", "bvp": "bvp_opt", "pinn": "bvp_nn"}
 #: per-sample figure keys and their column titles
@@ -67,6 +68,8 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n-points", type=int, default=100, help="collocation points of EL residual and violation")
     parser.add_argument("--traj-per-cell", type=int, default=4, help="trajectories per (family, phase) in the figure")
     parser.add_argument("--workers", type=int, default=1, help="processes for the solver rows (one problem set each)")
+    parser.add_argument("--merge", action="store_true",
+                        help="keep the rows of OUT/methods.json this run does not compute (same problems and checkpoint)")
 
 
 def command_line(runner: str, args: argparse.Namespace) -> str:
@@ -168,17 +171,18 @@ def run_family(gen, method: str, ps, T_ours, args) -> dict[str, list]:
 
     s, lim, bd, W = gen.s, gen.cfg.limits, ps.boundary(), ps.W
     plans, success, times, reasons = [], [], [], []
-    fn = None if method in ("ours", "refine") else solver(method)
+    fn = None if method in ("ours", "refine", "polish") else solver(method)
+    mode = {"ours": False, "refine": True, "polish": "energy"}.get(method)
     if fn is None:  # untimed warm-up: first-call costs (lazy compilation, allocations) are not solve time
-        gen.plan(bd[:1], W[:1], refine=method == "refine", warn=False)
+        gen.plan(bd[:1], W[:1], refine=mode, warn=False)
     for i in range(len(ps)):
         t0 = time.perf_counter()
         if fn is None:
-            poly, info = gen.plan(bd[i:i + 1], W[i:i + 1], refine=method == "refine", return_info=True, warn=False)
+            poly, info = gen.plan(bd[i:i + 1], W[i:i + 1], refine=mode, return_info=True, warn=False)
             dt = time.perf_counter() - t0
-            ok = bool(info.converged[0]) if method == "refine" else bool(info.finite[0]) and float(poly.T[0]) <= lim.T_max
+            ok = bool(info.converged[0]) if mode else bool(info.finite[0]) and float(poly.T[0]) <= lim.T_max
             plans.append(poly[0])
-            reasons.append("converged" if ok else "not converged" if method == "refine" else "non-finite plan")
+            reasons.append("converged" if ok else "not converged" if mode else "non-finite plan")
         else:
             T = None if method == "opt-free" else float(T_ours[i])
             try:
@@ -261,6 +265,35 @@ def _objective(rec: dict) -> np.ndarray:
     return np.asarray(rec["energy"]) + ALPHA_T * np.asarray(rec["T"])
 
 
+MERGE_KEYS = ("n", "seed", "n_steps", "n_points")
+
+
+def _merge(records: dict, methods: list[str], families: list[str], args: argparse.Namespace) -> list[str]:
+    """Add the rows of ``args.out/methods.json`` that this run did not compute to ``records`` (in
+    place); the earlier run must have the same problems, discretization and checkpoint. Returns its
+    command(s)."""
+    import json
+
+    path = Path(args.out) / "methods.json"
+    if not path.exists():
+        raise ValueError(f"--merge: no earlier result at {path}")
+    old = json.loads(path.read_text())
+    for k in MERGE_KEYS:
+        if old["settings"].get(k) != getattr(args, k):
+            raise ValueError(f"--merge: {path} was made with {k} = {old['settings'].get(k)!r}, this run has "
+                             f"{getattr(args, k)!r}; the rows would not be comparable")
+    if old["checkpoint"].get("sha256") != checkpoint_info(args.checkpoint).get("sha256"):
+        raise ValueError(f"--merge: {path} was made with another generator checkpoint")
+    missing = [f for f in families if f not in old["samples"]]
+    if missing:
+        raise ValueError(f"--merge: {path} has no rows for {', '.join(missing)}")
+    for fam in families:
+        for m, rec in old["samples"][fam].items():
+            if m not in methods and m in METHODS:
+                records[fam][m] = rec
+    return old.get("commands") or [old["command"]]
+
+
 def settings(args: argparse.Namespace) -> dict:
     """The parsed arguments as JSON values."""
     return {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
@@ -269,6 +302,7 @@ def settings(args: argparse.Namespace) -> dict:
 def duration_table(records: dict, families: list[str]) -> tuple[str, dict]:
     """Generator T against the optimal T (free-duration optimizer), per family."""
     rows, out = [], {}
+    polished = all("polish" in records[f] for f in families)
     for fam in families + ["all"]:
         fams = families if fam == "all" else [fam]
         t_g = np.concatenate([records[f]["ours"]["T"] for f in fams])
@@ -276,11 +310,24 @@ def duration_table(records: dict, families: list[str]) -> tuple[str, dict]:
         o_g = np.concatenate([_objective(records[f]["ours"]) for f in fams])
         o_o = np.concatenate([_objective(records[f]["opt-free"]) for f in fams])
         out[fam] = {"T_ours": mean_std(t_g), "T_opt": mean_std(t_o), "T_ratio": mean_std(t_g / t_o),
-                    "objective_ratio": mean_std(o_g / o_o)}
-        rows.append([fam, cell(t_g), cell(t_o), cell(t_g / t_o), cell(o_g / o_o)])
-    md = markdown_table(["Family", "T ours [s]", "T optimal [s]", "T ours / T optimal",
-                         f"(J+{ALPHA_T:g}T) ours / optimal"], rows)
-    return md, out
+                    "objective_ratio": mean_std(o_g / o_o), "objective_ratio_of_means": _ratio_of_means(o_g, o_o)}
+        rows.append([fam, cell(t_g), cell(t_o), cell(t_g / t_o), cell(o_g / o_o), _fmt(_ratio_of_means(o_g, o_o))])
+        if polished:
+            o_p = np.concatenate([_objective(records[f]["polish"]) for f in fams])
+            out[fam].update(polished_objective_ratio=mean_std(o_p / o_o),
+                            polished_objective_ratio_of_means=_ratio_of_means(o_p, o_o))
+            rows[-1] += [cell(o_p / o_o), _fmt(_ratio_of_means(o_p, o_o))]
+    head = ["Family", "T ours [s]", "T optimal [s]", "T ours / T optimal", f"(J+{ALPHA_T:g}T) ours / optimal",
+            "ratio of means"]
+    if polished:
+        head += ["energy-refined / optimal", "ratio of means"]
+    return markdown_table(head, rows), out
+
+
+def _ratio_of_means(a: np.ndarray, b: np.ndarray) -> float:
+    """``mean(a) / mean(b)`` over the problems where both are finite."""
+    ok = np.isfinite(a) & np.isfinite(b)
+    return float(a[ok].mean() / b[ok].mean()) if ok.any() else float("nan")
 
 
 def _traj_paths(gen, families, k: int, seed: int, n_steps: int) -> dict:
@@ -331,7 +378,7 @@ def run(args: argparse.Namespace) -> int:
     for fam in families:  # the generator rows first: the fixed-T baselines get exactly "Ours"' T
         ps = benchmark_problems(fam, args.n, args.seed)
         records[fam] = {}
-        for m in ("ours", "refine"):
+        for m in ("ours", "refine", "polish"):
             if m in methods:
                 records[fam][m] = run_family(gen, m, ps, None, args)
                 done(fam, m)
@@ -350,6 +397,10 @@ def run(args: argparse.Namespace) -> int:
         for fam, m in tasks:
             records[fam][m] = run_family(gen, m, benchmark_problems(fam, args.n, args.seed), T_ours[fam], args)
             done(fam, m)
+    commands = [command_line("methods", args)]
+    if args.merge:
+        commands = _merge(records, methods, families, args) + commands
+        methods = [m for m in METHODS if m in records[families[0]]]
     records = {fam: {m: records[fam][m] for m in methods} for fam in families}  # table order
     summary = {fam: {m: summarize(records[fam][m]) for m in methods} for fam in families}
     pooled = {m: {k: sum((records[f][m][k] for f in families), []) for k in records[families[0]][m]} for m in methods}
@@ -357,10 +408,11 @@ def run(args: argparse.Namespace) -> int:
     head = table([("all", METHODS[m], summary["all"][m]) for m in methods])
     per_family = table([(f, METHODS[m], summary[f][m]) for f in families for m in methods])
     result = {"machine": machine_info(), "checkpoint": checkpoint_info(args.checkpoint),
-              "command": command_line("methods", args), "settings": settings(args),
+              "command": " && ".join(commands), "commands": commands, "settings": settings(args),
               "methods": {m: METHODS[m] for m in methods}, "families": families, "summary": summary,
               "samples": records, "wall_s": time.perf_counter() - t_start}
-    md = [f"# Benchmark comparison\n\nCommand: `{command_line('methods', args)}`\n\n"
+    md = [f"# Benchmark comparison\n\nCommand{'s' if len(commands) > 1 else ''}: "
+          + " then ".join(f"`{c}`" for c in commands) + "\n\n"
           f"{args.n} problems per metric family (RR/RM/MM evenly), seed {args.seed}, "
           f"{args.n_steps} Magnus-4 steps and {args.n_points} collocation points for every method; fixed-T "
           f"baselines use the generator's T; baseline budget {args.max_iter} iterations (BVP-NN: {args.pinn_steps} "
@@ -371,7 +423,7 @@ def run(args: argparse.Namespace) -> int:
         dmd, result["duration"] = duration_table(records, families)
         md += ["\n## Generator duration against the optimal one\n", dmd]
     md.append("\nSuccess: Ours — finite plan with T <= T_max; Ours + refinement — pose error <= the refinement "
-              "tolerance; solvers — their own convergence report. Energy J_3, E.L. = RMS |E_3|_W, Vel/Acc = "
+              "tolerance; Ours + energy refinement — the same after the energy polish at the generator's T; solvers — their own convergence report. Energy J_3, E.L. = RMS |E_3|_W, Vel/Acc = "
               "dimensionless boundary-data error, Pose = |log(gT^-1 g_hat_T)|_W^2, Dyn. viol. = c_dyn.")
     if missing:
         md.append(f"\nNot run (solver missing from se3gym.solvers): {', '.join(METHODS[m] for m in missing)}.")

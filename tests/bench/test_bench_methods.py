@@ -26,7 +26,7 @@ def result(tmp_path_factory):
     ckpt = tiny_checkpoint(tmp)
     out = tmp / "out"
     rc = main(["bench", "methods", "--checkpoint", str(ckpt), "--n", str(N), "--families", ",".join(FAMS),
-               "--methods", ",".join(METHODS), "--max-iter", "2", "--threads", "1", "--traj-per-cell", "1",
+               "--methods", ",".join(METHODS), "--max-iter", "2", "--opt-max-iter", "2", "--threads", "1", "--traj-per-cell", "1",
                "--out", str(out)])
     assert rc == 0
     return out, json.loads((out / "methods.json").read_text()), (out / "methods.md").read_text()
@@ -120,7 +120,7 @@ def test_worker_processes_give_the_same_figures(result, tmp_path):
     ckpt = Path(res["settings"]["checkpoint"])
     out = tmp_path / "out"
     assert main(["bench", "methods", "--checkpoint", str(ckpt), "--n", str(N), "--families", ",".join(FAMS),
-                 "--methods", "ours,opt", "--max-iter", "2", "--threads", "1", "--traj-per-cell", "1",
+                 "--methods", "ours,opt", "--max-iter", "2", "--opt-max-iter", "2", "--threads", "1", "--traj-per-cell", "1",
                  "--workers", "2", "--out", str(out)]) == 0  # two solver tasks: a pool of two processes
     for fam in FAMS:
         par, ref = json.loads((out / "methods.json").read_text())["samples"][fam], res["samples"][fam]
@@ -144,3 +144,29 @@ def test_baselines_run_at_the_generators_duration(result, tmp_path):
         assert all(np.isfinite(s[m][k]).all() for k in ("energy", "el", "pose", "dyn", "bnd"))
     head = tables((out / "methods.md").read_text())[0]
     assert [r[1] for r in head[1:]] == ["Ours", "BVP-Opt", "BVP-NN"]
+
+
+def test_merge_adds_rows_to_an_earlier_result(result, tmp_path):
+    """--merge keeps the earlier rows, adds the new one, records both commands, refuses other problems."""
+    import shutil
+
+    out_dir, res, _ = result
+    out = tmp_path / "out"
+    shutil.copytree(out_dir, out)
+    ckpt = res["settings"]["checkpoint"]
+    base = ["bench", "methods", "--checkpoint", ckpt, "--families", ",".join(FAMS), "--threads", "1",
+            "--traj-per-cell", "1", "--out", str(out), "--merge", "--methods", "polish"]
+    assert main(base + ["--n", str(N)]) == 0
+    new = json.loads((out / "methods.json").read_text())
+    assert list(new["methods"]) == ["ours", "refine", "polish", "opt", "opt-free"]
+    assert new["commands"][0] == res["command"] and len(new["commands"]) == 2
+    for fam in FAMS:
+        for m in METHODS:
+            assert new["samples"][fam][m] == res["samples"][fam][m]
+        # same T as the generator; the energy refinement is at most the pose-only refinement's energy
+        assert new["samples"][fam]["polish"]["T"] == res["samples"][fam]["ours"]["T"]
+        for e_pol, e_ref in zip(new["samples"][fam]["polish"]["energy"], res["samples"][fam]["refine"]["energy"]):
+            assert e_pol <= e_ref * (1 + 1e-6)
+    assert "energy-refined / optimal" in (out / "methods.md").read_text()
+    assert main(base + ["--n", str(N + 1)]) == 2  # other problems: refused, nothing written
+    assert json.loads((out / "methods.json").read_text()) == new
