@@ -9,8 +9,8 @@ gap in about a second per problem; this module does most of it for a whole batch
 :meth:`TwistPolynomial.energy` is a sum of squares ``|R(c)|^2`` with
 ``R_q = sqrt(T w_q) L^T nabla^{s-1} V(u_q)`` (``W = L L^T``), a cubic polynomial in the head
 output ``c`` (coefficients ``a = a_0 + c M``, boundary derivatives exact by completion). Each
-iteration linearises ``R`` (forward differences in the ``6 n_c`` free directions, one batched
-jet evaluation) and the pose residual ``r(c) = log(gT^-1 g_hat_T(c))`` (the linearised Jacobian of
+iteration linearises ``R`` (its exact Jacobian, :func:`residual_jacobian`, from the connection's
+bilinear form at the quadrature nodes) and the pose residual ``r(c) = log(gT^-1 g_hat_T(c))`` (the linearised Jacobian of
 :mod:`se3gym.generator.refine`) and solves, per problem, the equality-constrained least squares
 
     min_d |R + J_R d|^2 + mu |d|_D^2   s.t.   r + J_p d = 0
@@ -30,6 +30,7 @@ import torch
 from torch import Tensor
 
 from se3gym.generator.refine import pose_jacobian
+from se3gym.geometry.connection import LeviCivita
 from se3gym.trajectory import TwistPolynomial
 from se3gym.trajectory.jets import gauss_legendre
 
@@ -61,8 +62,70 @@ def _residuals(a: Tensor, T: Tensor, L: Tensor, s: int, nodes: Tensor, sw: Tenso
     return (R * (sw * T[..., None].sqrt())[..., None]).flatten(-2)
 
 
+def christoffel(W: Tensor) -> Tensor:
+    """(b, 6, 6, 6) ``Gamma`` with ``(nabla_x y)_i = Gamma_ijk x_j y_k`` for metrics (b, 6, 6)."""
+    eye = torch.eye(6, dtype=W.dtype)
+    conn = LeviCivita(W[:, None, None], check=False)
+    b = W.shape[0]
+    x = eye[:, None, :].expand(b, 6, 6, 6)  # [j, k] -> e_j
+    y = eye[None, :, :].expand(b, 6, 6, 6)  # [j, k] -> e_k
+    return conn(x, y).permute(0, 3, 1, 2)  # (b, j, k, i) -> (b, i, j, k)
+
+
+def residual_jacobian(a: Tensor, T: Tensor, L: Tensor, s: int, M: Tensor, nodes: Tensor,
+                      sw: Tensor, gamma: Tensor) -> tuple[Tensor, Tensor]:
+    """``R`` (b, Q*6) and its exact Jacobian (b, Q*6, 6 n_c) in the head output ``c``.
+
+    With ``D1 = V' + nabla_V V`` and ``D2 = D1' + nabla_V D1`` (``nabla^2 V``), the variation under
+    ``dV`` is linear in ``(dV, dV', dV'')``: ``dD1 = dV' + H_V dV + G_V dV`` and
+    ``dD2 = dV'' + (H_V + 2 G_V) dV' + (H_V' + G_V' + H_D1 + G_V H_V + G_V G_V) dV``, with
+    ``G_x y = nabla_x y`` and ``H_x y = nabla_y x`` (from the Christoffel array ``gamma`` of
+    :func:`christoffel`). A free direction ``(i, j)`` of ``c`` moves the twist by ``e_i phi_j(u)``,
+    ``phi = u^k M^T`` (derivatives ``phi'/T``, ``phi''/T^2``).
+    """
+    poly = TwistPolynomial.from_normalized(a, T)
+    V = [poly.twist(tau=nodes, order=k) for k in range(s)]  # (b, Q, 6) each
+    eye = torch.eye(6, dtype=a.dtype)
+
+    def G(x):
+        return torch.einsum("bijk,bqj->bqik", gamma, x)
+
+    def H(x):
+        return torch.einsum("bijk,bqk->bqij", gamma, x)
+
+    def nab(x, y):
+        return torch.einsum("bqik,bqk->bqi", G(x), y)
+
+    if s == 1:
+        D, coef = V[0], [eye.expand(V[0].shape + (6,))]
+    else:
+        G0, H0 = G(V[0]), H(V[0])
+        D1 = V[1] + torch.einsum("bqik,bqk->bqi", G0, V[0])
+        if s == 2:
+            D, coef = D1, [H0 + G0, eye.expand(G0.shape)]
+        else:
+            D = V[2] + nab(V[1], V[0]) + torch.einsum("bqik,bqk->bqi", G0, V[1] + D1)
+            coef = [H(V[1]) + G(V[1]) + H(D1) + G0 @ H0 + G0 @ G0, H0 + 2.0 * G0, eye.expand(G0.shape)]
+    n1 = M.shape[1]
+    k = torch.arange(n1, dtype=a.dtype)
+    scale = sw[None, :] * T[:, None].sqrt()  # (b, Q)
+    LT = L.transpose(-1, -2)[:, None]  # (b, 1, 6, 6)
+    A, Phi = [], []
+    for order, Ao in enumerate(coef):  # Ao (b, Q, 6, 6) acts on d^order V / dt^order
+        falling = torch.ones(n1, dtype=a.dtype)
+        for m in range(order):
+            falling = falling * (k - m)
+        pw = torch.where(k >= order, nodes[:, None] ** (k - order).clamp_min(0), torch.zeros(()))  # (Q, n+1)
+        Phi.append((pw * falling) @ M.T / T[:, None, None] ** order)  # (b, Q, n_c)
+        A.append(LT @ Ao)
+    J = torch.einsum("rbqoi,rbqn->bqoin", torch.stack(A), torch.stack(Phi)) * scale[..., None, None, None]
+    R = (LT @ D.unsqueeze(-1)).squeeze(-1) * scale[..., None]  # (b, Q, 6)
+    b, Q = R.shape[:2]
+    return R.reshape(b, Q * 6), J.reshape(b, Q * 6, -1)
+
+
 def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor, W: Tensor, s: int,
-                  n_steps: int, *, iterations: int = 4, mu0: float = 1e-6, fd_step: float = 1e-6) -> PolishResult:
+                  n_steps: int, *, iterations: int = 4, mu0: float = 1e-6) -> PolishResult:
     """Batched constrained Gauss-Newton on ``J_s`` with the terminal pose held (module docstring).
 
     Args:
@@ -76,7 +139,6 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
         n_steps: Magnus-4 steps of the pose constraint.
         iterations: constrained Gauss-Newton iterations.
         mu0: initial relative damping.
-        fd_step: relative forward-difference step of the residual Jacobian.
 
     Returns:
         :class:`PolishResult` (the pose is *not* yet refined to tolerance: run ``gauss_newton``).
@@ -87,9 +149,9 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     nodes, weights = gauss_legendre(s * (M.shape[1] - 1) + 1, f64)
     sw = weights.sqrt()
     L = torch.linalg.cholesky(W)
+    gamma = christoffel(W)
     Wn = W
     g_inv = torch.linalg.inv(g_target)
-    eye_v = torch.eye(nv, dtype=f64)
 
     def resid(c: Tensor, idx: Tensor) -> Tensor:
         return _residuals(a0[idx] + c @ M, T[idx], L[idx], s, nodes, sw)
@@ -108,19 +170,11 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     mu = torch.full((B,), mu0, dtype=f64)
     rho = torch.zeros(B, dtype=f64)
     iters = torch.zeros(B, dtype=torch.int64)
-    # the free directions, as perturbations of a: (nv, 6, n+1) = e_(i, j) M_j
-    basis = torch.zeros(nv, 6, n_c, dtype=f64)
-    basis.view(nv, nv)[:] = eye_v
-    dirs_a = basis @ M  # (nv, 6, n+1)
     for _ in range(iterations):
         idx = every
         ca = c[idx]
-        h = fd_step * (1.0 + ca.abs().amax((-1, -2)))  # (b,)
         a = a0[idx] + ca @ M
-        a_pert = a[:, None] + h[:, None, None, None] * dirs_a  # (b, nv, 6, n+1)
-        R0 = resid(ca, idx)
-        Rp = _residuals(a_pert, T[idx][:, None].expand(-1, nv), L[idx][:, None].expand(-1, nv, 6, 6), s, nodes, sw)
-        JR = ((Rp - R0[:, None]) / h[:, None, None]).transpose(-1, -2)  # (b, m, nv)
+        R0, JR = residual_jacobian(a, T[idx], L[idx], s, M, nodes, sw, gamma[idx])  # (b, m), (b, m, nv)
         r, Jp = pose_jacobian(a, T[idx], g_inv[idx], n_steps, M)  # (b, 6), (b, 6, nv)
         H = JR.transpose(-1, -2) @ JR
         g = (JR.transpose(-1, -2) @ R0.unsqueeze(-1)).squeeze(-1)
