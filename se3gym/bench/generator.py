@@ -6,6 +6,9 @@ Times (best of ``--repeats`` after one warm-up, this process, ``--threads`` torc
   ``n_steps``-step Magnus-4 grid (what a user needs to fly the plan);
 - single plan: ``gen.plan`` on one problem (batch 1);
 - refinement: the extra time of ``refine=True`` for the batch, and for one problem;
+- energy refinement: the extra time of ``refine="energy"`` (energy polish at the network's T, then
+  the pose refinement) for the batch and for one problem, with the mean energy ``J_s`` before
+  and after (pose-refined vs energy-refined plans of the same problems);
 - the reference optimizer (:func:`se3gym.solvers.optimize`, free T) on ``--n-ref`` problems, one at
   a time; speed-up = reference seconds per problem / generator seconds per problem (batched and
   single).
@@ -92,7 +95,13 @@ def run(args: argparse.Namespace) -> int:
     t_batch_refine = _best(lambda: gen.plan(bd, W, refine=True, warn=False).poses(n_steps), args.repeats)
     t_single = _best(lambda: gen.plan(one_bd, one_W, warn=False), args.repeats)
     t_single_refine = _best(lambda: gen.plan(one_bd, one_W, refine=True, warn=False), args.repeats)
-    _, info = gen.plan(bd, W, refine=True, return_info=True, warn=False)
+    t_batch_energy = _best(lambda: gen.plan(bd, W, refine="energy", warn=False).poses(n_steps), max(1, args.repeats // 2))
+    t_single_energy = _best(lambda: gen.plan(one_bd, one_W, refine="energy", warn=False), args.repeats)
+    pose_refined, info = gen.plan(bd, W, refine=True, return_info=True, warn=False)
+    energy_refined, info_e = gen.plan(bd, W, refine="energy", return_info=True, warn=False)
+    W64 = W.double()
+    J_pose = pose_refined.to(torch.float64).energy(W64, gen.s)
+    J_energy = energy_refined.to(torch.float64).energy(W64, gen.s)
     result = {
         "machine": machine_info(), "checkpoint": str(args.checkpoint or "assets/generator.pt"),
         "batch": args.batch, "n_steps": n_steps,
@@ -104,6 +113,12 @@ def run(args: argparse.Namespace) -> int:
         "refine_iterations_mean": float(info.iterations.double().mean()),
         "raw_pose_error_mean": float(info.raw_pose_error.mean()),
         "refined_pose_error_max": float(info.pose_error.max()),
+        "batch_energy_refine_extra_ms": 1e3 * (t_batch_energy - t_batch),
+        "single_energy_refine_extra_ms": 1e3 * (t_single_energy - t_single),
+        "energy_pose_refined_mean": float(J_pose.mean()),
+        "energy_energy_refined_mean": float(J_energy.mean()),
+        "energy_ratio_median": float((J_energy / J_pose).median()),
+        "energy_refined_pose_error_max": float(info_e.pose_error.max()),
     }
     if args.n_ref:
         from se3gym.generator.evaluate import reference

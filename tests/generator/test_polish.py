@@ -83,3 +83,21 @@ def test_bad_refine_arguments(model):
         model.plan(ps.boundary(), ps.W, refine="fast")
     with pytest.raises(ValueError, match="polish_iterations"):
         model.plan(ps.boundary(), ps.W, refine="energy", polish_iterations=0)
+
+
+@pytest.mark.parametrize("s", [1, 2, 3])
+def test_residual_jacobian_is_exact(model, s):
+    """The analytic Jacobian (Christoffel array) equals central differences of the jet residuals."""
+    from se3gym.generator.polish import christoffel, residual_jacobian
+
+    ps = problems("WCB", "MM", 2, seed=4)
+    bd, a0, M, c, T, g = _setup(model, ps)
+    nodes, w = gauss_legendre(s * 12 + 1, F64)
+    L = torch.linalg.cholesky(ps.W)
+    R, J = residual_jacobian(a0 + c @ M, T, L, s, M, nodes, w.sqrt(), christoffel(ps.W))
+    torch.testing.assert_close(R, _residuals(a0 + c @ M, T, L, s, nodes, w.sqrt()), rtol=1e-12, atol=1e-12)
+    nv, h = J.shape[-1], 1e-6
+    basis = torch.eye(nv, dtype=F64).reshape(nv, 6, -1)
+    fd = torch.stack([(_residuals(a0 + (c + h * e) @ M, T, L, s, nodes, w.sqrt())
+                       - _residuals(a0 + (c - h * e) @ M, T, L, s, nodes, w.sqrt())) / (2 * h) for e in basis], -1)
+    assert float((J - fd).abs().max()) <= 1e-7 * float(fd.abs().max())
