@@ -212,6 +212,7 @@ def _refine(gen, out: dict, bd: Boundary, W: Tensor, tol: float, max_iter: int, 
     ``polish_iterations`` energy-polish steps (:mod:`se3gym.generator.polish`) if > 0."""
     a0, M, c64, T64, g_rel = _setup64(gen, out, bd)
     W64 = W.to(torch.float64)
+    W64 = 0.5 * (W64 + W64.transpose(-1, -2))  # a float32 metric is symmetric only to float32 rounding
     e0 = None
     if polish_iterations > 0:
         from se3gym.generator.polish import polish_energy

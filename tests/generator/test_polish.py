@@ -101,3 +101,11 @@ def test_residual_jacobian_is_exact(model, s):
     fd = torch.stack([(_residuals(a0 + (c + h * e) @ M, T, L, s, nodes, w.sqrt())
                        - _residuals(a0 + (c - h * e) @ M, T, L, s, nodes, w.sqrt())) / (2 * h) for e in basis], -1)
     assert float((J - fd).abs().max()) <= 1e-7 * float(fd.abs().max())
+
+
+def test_energy_refinement_in_float32(model):
+    """float32 problems (the shipped model's dtype): a float32 metric cast to float64 is symmetric
+    only to float32 rounding; the refinement must accept it and return float32 plans."""
+    ps = problems("WC", "MM", 3, seed=5, dtype=torch.float32)
+    poly, info = model.plan(ps.boundary(), ps.W, refine="energy", return_info=True, warn=False)
+    assert poly.dtype == torch.float32 and bool(info.converged.all())

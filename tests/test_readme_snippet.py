@@ -1,0 +1,18 @@
+"""The README's Python example runs as written (on a smaller batch)."""
+import re
+from pathlib import Path
+
+import torch
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def test_readme_python_example_runs():
+    text = README.read_text()
+    block = re.search(r"## The generator from Python\n\n```python\n(.*?)```", text, re.S)
+    assert block, "README lost its Python example"
+    scope: dict = {}
+    exec(compile(block.group(1).replace("512", "8"), "README.md", "exec"), scope)
+    assert scope["poly"].shape == (8,) and scope["poses"].shape == (8, 65, 4, 4)
+    assert bool(scope["info"].converged.all()) and scope["info"].polished
+    assert scope["prop"].c.shape[0] == 8 and bool(torch.isfinite(scope["prop"].T).all())
