@@ -150,7 +150,7 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     sw = weights.sqrt()
     L = torch.linalg.cholesky(W)
     gamma = christoffel(W)
-    Wn = W
+    Winv = torch.linalg.inv(W)
     g_inv = torch.linalg.inv(g_target)
 
     def resid(c: Tensor, idx: Tensor) -> Tensor:
@@ -159,13 +159,12 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     def merit(c: Tensor, idx: Tensor, rho: Tensor) -> tuple[Tensor, Tensor]:
         J = resid(c, idx).square().sum(-1)
         r, _ = pose_jacobian(a0[idx] + c @ M, T[idx], g_inv[idx], n_steps, M, with_jacobian=False)
-        rw = (r * (Wn[idx] @ r.unsqueeze(-1)).squeeze(-1)).sum(-1).clamp_min(0).sqrt()
+        rw = (r * (W[idx] @ r.unsqueeze(-1)).squeeze(-1)).sum(-1).clamp_min(0).sqrt()
         return J + rho * rw, J
 
     every = torch.arange(B)
     c = c0.clone()
-    R = resid(c, every)
-    J0 = R.square().sum(-1)
+    J0 = resid(c, every).square().sum(-1)
     J = J0.clone()
     mu = torch.full((B,), mu0, dtype=f64)
     rho = torch.zeros(B, dtype=f64)
@@ -187,8 +186,7 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
         sol = torch.linalg.solve(K, rhs.unsqueeze(-1)).squeeze(-1)
         step, lam = sol[:, :nv], sol[:, nv:]
         # exact-penalty weight: above the multipliers' size in the W^-1 norm of r's dual
-        Winv = torch.linalg.inv(Wn[idx])
-        lam_w = (lam * (Winv @ lam.unsqueeze(-1)).squeeze(-1)).sum(-1).clamp_min(0).sqrt()
+        lam_w = (lam * (Winv[idx] @ lam.unsqueeze(-1)).squeeze(-1)).sum(-1).clamp_min(0).sqrt()
         rho[idx] = torch.maximum(rho[idx], 2.0 * lam_w)
         m_old, _ = merit(ca, idx, rho[idx])
         cand = ca + step.reshape(ca.shape)
