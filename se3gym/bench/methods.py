@@ -37,6 +37,7 @@ import numpy as np
 from se3gym.bench.common import RESULTS_DIR, machine_info, markdown_table, write_results
 
 METHODS = {"ours": "Ours", "refine": "Ours + refinement", "polish": "Ours + energy refinement",
+           "polish-free": "Ours + energy refinement (free T)",
            "opt": "Reference optimizer",
            "opt-free": "Reference optimizer (free T)", "bvp": "BVP-Opt", "pinn": "BVP-NN"}
 SOLVER_FUNCS = {"opt": "optimize", "opt-free": "optimize", "bvp": "bvp_opt", "pinn": "bvp_nn"}
@@ -44,6 +45,7 @@ SOLVER_FUNCS = {"opt": "optimize", "opt-free": "optimize", "bvp": "bvp_opt", "pi
 COLUMNS = (("energy", "Energy"), ("el", "E.L. (RMS)"), ("bnd", "Vel/Acc"), ("pose", "Pose"),
            ("T", "T [s]"), ("dyn", "Dyn. viol."), ("time_s", "Solve time [s]"))
 ALPHA_T = 50.0  # the reference optimizer's default time weight (objective J_3 + alpha_t T)
+GENERATOR_ROWS = ("ours", "refine", "polish", "polish-free")
 
 
 def add_common_args(parser: argparse.ArgumentParser, n_default: int, n_help: str = "problems per metric family",
@@ -171,8 +173,8 @@ def run_family(gen, method: str, ps, T_ours, args) -> dict[str, list]:
 
     s, lim, bd, W = gen.s, gen.cfg.limits, ps.boundary(), ps.W
     plans, success, times, reasons = [], [], [], []
-    fn = None if method in ("ours", "refine", "polish") else solver(method)
-    mode = {"ours": False, "refine": True, "polish": "energy"}.get(method)
+    fn = None if method in GENERATOR_ROWS else solver(method)
+    mode = {"ours": False, "refine": True, "polish": "energy", "polish-free": "optimal"}.get(method)
     if fn is None:  # untimed warm-up: first-call costs (lazy compilation, allocations) are not solve time
         gen.plan(bd[:1], W[:1], refine=mode, warn=False)
     for i in range(len(ps)):
@@ -302,7 +304,7 @@ def settings(args: argparse.Namespace) -> dict:
 def duration_table(records: dict, families: list[str]) -> tuple[str, dict]:
     """Generator T against the optimal T (free-duration optimizer), per family."""
     rows, out = [], {}
-    polished = all("polish" in records[f] for f in families)
+    extra = [m for m in ("polish", "polish-free") if all(m in records[f] for f in families)]
     for fam in families + ["all"]:
         fams = families if fam == "all" else [fam]
         t_g = np.concatenate([records[f]["ours"]["T"] for f in fams])
@@ -312,15 +314,15 @@ def duration_table(records: dict, families: list[str]) -> tuple[str, dict]:
         out[fam] = {"T_ours": mean_std(t_g), "T_opt": mean_std(t_o), "T_ratio": mean_std(t_g / t_o),
                     "objective_ratio": mean_std(o_g / o_o), "objective_ratio_of_means": _ratio_of_means(o_g, o_o)}
         rows.append([fam, cell(t_g), cell(t_o), cell(t_g / t_o), cell(o_g / o_o), _fmt(_ratio_of_means(o_g, o_o))])
-        if polished:
-            o_p = np.concatenate([_objective(records[f]["polish"]) for f in fams])
-            out[fam].update(polished_objective_ratio=mean_std(o_p / o_o),
-                            polished_objective_ratio_of_means=_ratio_of_means(o_p, o_o))
+        for m in extra:
+            o_p = np.concatenate([_objective(records[f][m]) for f in fams])
+            out[fam][f"{m}_objective_ratio"] = mean_std(o_p / o_o)
+            out[fam][f"{m}_objective_ratio_of_means"] = _ratio_of_means(o_p, o_o)
             rows[-1] += [cell(o_p / o_o), _fmt(_ratio_of_means(o_p, o_o))]
     head = ["Family", "T ours [s]", "T optimal [s]", "T ours / T optimal", f"(J+{ALPHA_T:g}T) ours / optimal",
             "ratio of means"]
-    if polished:
-        head += ["energy-refined / optimal", "ratio of means"]
+    for m in extra:
+        head += [f"{METHODS[m]} / optimal", "ratio of means"]
     return markdown_table(head, rows), out
 
 
@@ -378,7 +380,7 @@ def run(args: argparse.Namespace) -> int:
     for fam in families:  # the generator rows first: the fixed-T baselines get exactly "Ours"' T
         ps = benchmark_problems(fam, args.n, args.seed)
         records[fam] = {}
-        for m in ("ours", "refine", "polish"):
+        for m in GENERATOR_ROWS:
             if m in methods:
                 records[fam][m] = run_family(gen, m, ps, None, args)
                 done(fam, m)

@@ -10,7 +10,8 @@
    ``cfg.n_steps`` steps) drops to ``tol``; the boundary twist data stay exact (completion). With
    ``refine="energy"`` :func:`se3gym.generator.polish.polish_energy` first lowers the energy
    ``J_s`` at the network's duration with the pose held (``polish_iterations`` constrained
-   Gauss-Newton steps), then the pose is refined as before;
+   Gauss-Newton steps), then the pose is refined as before; ``refine="optimal"`` also moves the
+   duration, minimising ``J_s + alpha_t T`` (the reference optimizer's objective);
 4. returns the :class:`~se3gym.trajectory.TwistPolynomial` (plans start at I: left invariance),
    and with ``return_info=True`` also a :class:`PlanInfo`.
 
@@ -32,9 +33,11 @@ from se3gym.geometry import metrics, se3
 from se3gym.geometry.metrics import check_metric
 from se3gym.generator.refine import gauss_newton
 from se3gym.solvers.report import BOUNDARY_SLACK
+from se3gym.generator.prior import inverse_softplus
 from se3gym.trajectory import T_EPS, Boundary, TwistPolynomial, duration, pose_error
 
-POLISH_ITERATIONS = 10  # constrained Gauss-Newton steps of refine="energy"
+POLISH_ITERATIONS = 10  # constrained Gauss-Newton steps of refine="energy" | "optimal"
+DEFAULT_ALPHA_T = 50.0  # time weight of refine="optimal" (the reference optimizer's default)
 
 # feature slices of `model.features` checked by `distribution_flags`
 _GROUPS = {"relative_pose": slice(0, 15), "boundary_twists": slice(15, 39), "metric": slice(39, 60)}
@@ -128,7 +131,7 @@ def _check(boundary: Boundary, W: Tensor) -> torch.Size:
 @torch.no_grad()
 def plan(gen, boundary: Boundary, W: Tensor, refine: bool | str = False, return_info: bool = False, *,
          tol: float = 1e-10, max_iter: int = 20, warn: bool = True, jacobian: str = "linearized",
-         polish_iterations: int | None = None):
+         polish_iterations: int | None = None, alpha_t: float = DEFAULT_ALPHA_T):
     """Plan trajectories for a batch of problems (see the module docstring).
 
     Args:
@@ -136,21 +139,23 @@ def plan(gen, boundary: Boundary, W: Tensor, refine: bool | str = False, return_
         boundary: :class:`Boundary` with batch shape ``...`` (float32 or float64).
         W: (..., 6, 6) or (6, 6) SPD metric, same dtype.
         refine: ``False``; ``True`` or ``"pose"``: Gauss-Newton refinement of the terminal pose;
-            ``"energy"``: the energy polish at fixed T, then the pose refinement.
+            ``"energy"``: the energy polish at fixed T, then the pose refinement; ``"optimal"``: the
+            polish of ``J_s + alpha_t T`` over the coefficients and T, then the pose refinement.
         return_info: also return a :class:`PlanInfo`.
         tol: refinement target for ``|log(gT^-1 g_hat_T)|_W^2``.
         max_iter: refinement iteration limit.
         warn: emit an :class:`OutOfDistributionWarning` when a problem is flagged.
         jacobian: refinement Jacobian, ``"linearized"`` (fast) or ``"autograd"`` (exact, slow).
-        polish_iterations: constrained Gauss-Newton steps of ``refine="energy"`` (default
-            :data:`POLISH_ITERATIONS`).
+        polish_iterations: constrained Gauss-Newton steps of ``refine="energy"|"optimal"``
+            (default :data:`POLISH_ITERATIONS`).
+        alpha_t: time weight of ``refine="optimal"`` [energy units / s] (the reference optimizer's).
 
     Returns:
         ``TwistPolynomial`` (batch ``...``, the problem's dtype, from I), or ``(poly, PlanInfo)``.
     """
     t0 = time.perf_counter()
     prop = _propose(gen, boundary, W, refine, tol, max_iter, warn, jacobian, measure=return_info,
-                    polish_iterations=polish_iterations)
+                    polish_iterations=polish_iterations, alpha_t=alpha_t)
     poly = prop.plan()
     if not return_info:
         return poly
@@ -207,9 +212,14 @@ def _setup64(gen, out: dict, bd: Boundary) -> tuple[Tensor, Tensor, Tensor, Tens
 
 
 def _refine(gen, out: dict, bd: Boundary, W: Tensor, tol: float, max_iter: int, jacobian: str = "linearized",
-            polish_iterations: int = 0):
+            polish_iterations: int = 0, free_T: bool = False, alpha_t: float = DEFAULT_ALPHA_T):
     """Gauss-Newton on the head output ``c`` in float64 (see :mod:`se3gym.generator.refine`), after
-    ``polish_iterations`` energy-polish steps (:mod:`se3gym.generator.polish`) if > 0."""
+    ``polish_iterations`` energy-polish steps (:mod:`se3gym.generator.polish`) if > 0, with the
+    duration a variable too when ``free_T`` (objective ``J_s + alpha_t T``).
+
+    Returns:
+        ``(RefineResult, T)``: T (B,) float64 the (possibly changed) durations.
+    """
     a0, M, c64, T64, g_rel = _setup64(gen, out, bd)
     W64 = W.to(torch.float64)
     W64 = 0.5 * (W64 + W64.transpose(-1, -2))  # a float32 metric is symmetric only to float32 rounding
@@ -218,11 +228,26 @@ def _refine(gen, out: dict, bd: Boundary, W: Tensor, tol: float, max_iter: int, 
         from se3gym.generator.polish import polish_energy
 
         e0 = pose_error(TwistPolynomial.from_normalized(a0 + c64 @ M, T64).end_pose(gen.cfg.n_steps), g_rel, W64)
-        c64 = polish_energy(a0, M, c64, T64, g_rel, W64, gen.cfg.s, gen.cfg.n_steps, iterations=polish_iterations).c
+        a0_of_T = None
+        if free_T:
+            f64 = torch.float64
+            bd64 = Boundary(torch.eye(4, dtype=f64).expand_as(g_rel), g_rel,
+                            *(getattr(bd, k).to(f64) for k in ("xi0", "xiT", "dxi0", "dxiT")))
+            log_g64, zeros = out["log_g"].to(f64), torch.zeros_like(c64)
+
+            def a0_of_T(Tv: Tensor) -> Tensor:
+                return gen.coefficients(zeros, bd64, Tv, log_g64)
+
+        pol = polish_energy(a0, M, c64, T64, g_rel, W64, gen.cfg.s, gen.cfg.n_steps, iterations=polish_iterations,
+                            a0_of_T=a0_of_T, alpha_t=alpha_t, T_bounds=(T_EPS, gen.cfg.limits.T_max))
+        c64 = pol.c
+        if free_T:
+            T64 = pol.T
+            a0 = a0_of_T(T64)
     res = gauss_newton(a0, M, c64, T64, g_rel, W64, gen.cfg.n_steps, tol=tol, max_iter=max_iter, jacobian=jacobian)
     if e0 is not None:
         res.initial_error = e0  # the network's own pose error, before the polish moved it
-    return res
+    return res, T64
 
 
 @dataclass
@@ -264,7 +289,7 @@ class Proposal:
 @torch.no_grad()
 def propose(gen, boundary: Boundary, W: Tensor, refine: bool | str = False, *, tol: float = 1e-10,
             max_iter: int = 20, warn: bool = True, jacobian: str = "linearized",
-            polish_iterations: int | None = None) -> Proposal:
+            polish_iterations: int | None = None, alpha_t: float = DEFAULT_ALPHA_T) -> Proposal:
     """The network's ``(c, tau)`` for a batch of problems, as a :class:`Proposal`.
 
     The same checks, distribution flags and (with ``refine``) the same Gauss-Newton refinement of
@@ -272,7 +297,7 @@ def propose(gen, boundary: Boundary, W: Tensor, refine: bool | str = False, *, t
     ``plan(...)``. The proposal's batch is the broadcast of ``boundary`` and ``W``.
     """
     return _propose(gen, boundary, W, refine, tol, max_iter, warn, jacobian, measure=True,
-                    polish_iterations=polish_iterations)
+                    polish_iterations=polish_iterations, alpha_t=alpha_t)
 
 
 def _refine_mode(refine) -> str | None:
@@ -280,13 +305,14 @@ def _refine_mode(refine) -> str | None:
         return None
     if refine is True or refine == "pose":
         return "pose"
-    if refine == "energy":
-        return "energy"
-    raise ValueError(f"refine must be False, True, 'pose' or 'energy', got {refine!r}")
+    if refine in ("energy", "optimal"):
+        return refine
+    raise ValueError(f"refine must be False, True, 'pose', 'energy' or 'optimal', got {refine!r}")
 
 
 def _propose(gen, boundary: Boundary, W: Tensor, refine, tol: float, max_iter: int, warn: bool,
-             jacobian: str, measure: bool, polish_iterations: int | None = None) -> Proposal:
+             jacobian: str, measure: bool, polish_iterations: int | None = None,
+             alpha_t: float = DEFAULT_ALPHA_T) -> Proposal:
     """:func:`propose`; with ``measure=False`` and no refinement the raw pose error is not
     integrated and ``info`` is None (what :func:`plan` without ``return_info`` needs)."""
     from se3gym.generator.model import features
@@ -305,9 +331,13 @@ def _propose(gen, boundary: Boundary, W: Tensor, refine, tol: float, max_iter: i
     c, B, info = out["c"], W_f.shape[0], None
     errors = None
     if mode and B:
-        res = _refine(gen, out, bd_f, W_f, tol, max_iter, jacobian,
-                      polish_iterations=n_polish if mode == "energy" else 0)
+        res, T_new = _refine(gen, out, bd_f, W_f, tol, max_iter, jacobian,
+                             polish_iterations=n_polish if mode in ("energy", "optimal") else 0,
+                             free_T=mode == "optimal", alpha_t=alpha_t)
         c = res.c.to(c.dtype)
+        if mode == "optimal":  # the polish moved T: the raw duration follows (T < T_max: invertible)
+            out["T"] = T_new.to(c.dtype)
+            out["tau"] = inverse_softplus((out["T"] - T_EPS).clamp_min(1e-12)).to(c.dtype)
         errors = res.initial_error.to(c.dtype), res.pose_error.to(c.dtype), res.iterations, res.converged
     elif measure:
         poly = TwistPolynomial.from_normalized(gen.coefficients(c, bd_f, out["T"], out["log_g"]), out["T"])
@@ -318,7 +348,7 @@ def _propose(gen, boundary: Boundary, W: Tensor, refine, tol: float, max_iter: i
         raw_err, err, iters, converged = (x.reshape(batch) for x in errors)
         info = PlanInfo(raw_pose_error=raw_err, pose_error=err, iterations=iters, converged=converged, ood=ood,
                         flags=flags, T_at_max=T >= gen.cfg.limits.T_max, refined=mode is not None,
-                        polished=mode == "energy",
+                        polished=mode in ("energy", "optimal"),
                         finite=torch.isfinite(c).all(-1).all(-1).reshape(batch) & torch.isfinite(T),
                         time_ms=1e3 * (time.perf_counter() - t0))
     fields = [getattr(bd_f, k).reshape(batch + getattr(bd_f, k).shape[1:]) for k in ("xi0", "xiT", "dxi0", "dxiT")]

@@ -24,6 +24,7 @@ drives the pose error to the tolerance. Float64 throughout; T is not changed.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -31,7 +32,7 @@ from torch import Tensor
 
 from se3gym.generator.refine import pose_jacobian
 from se3gym.geometry.connection import LeviCivita
-from se3gym.trajectory import TwistPolynomial
+from se3gym.trajectory import T_EPS, T_MAX, TwistPolynomial
 from se3gym.trajectory.jets import gauss_legendre
 
 
@@ -41,15 +42,17 @@ class PolishResult:
 
     Attributes:
         c: (B, 6, n_c) polished coefficients (float64).
-        energy: (B,) ``J_s`` at ``c``.
+        energy: (B,) ``J_s`` at ``c`` (plus ``alpha_t T`` when T is free).
         initial_energy: (B,) ``J_s`` at the start.
         iterations: (B,) int64 accepted steps per problem.
+        T: (B,) durations [s] after the polish (the given ones when T is fixed).
     """
 
     c: Tensor
     energy: Tensor
     initial_energy: Tensor
     iterations: Tensor
+    T: Tensor | None = None
 
 
 def _residuals(a: Tensor, T: Tensor, L: Tensor, s: int, nodes: Tensor, sw: Tensor) -> Tensor:
@@ -125,7 +128,8 @@ def residual_jacobian(a: Tensor, T: Tensor, L: Tensor, s: int, M: Tensor, nodes:
 
 
 def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor, W: Tensor, s: int,
-                  n_steps: int, *, iterations: int = 4, mu0: float = 1e-6) -> PolishResult:
+                  n_steps: int, *, iterations: int = 4, mu0: float = 1e-6, a0_of_T=None,
+                  alpha_t: float = 0.0, T_bounds: tuple[float, float] = (T_EPS, T_MAX)) -> PolishResult:
     """Batched constrained Gauss-Newton on ``J_s`` with the terminal pose held (module docstring).
 
     Args:
@@ -139,12 +143,20 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
         n_steps: Magnus-4 steps of the pose constraint.
         iterations: constrained Gauss-Newton iterations.
         mu0: initial relative damping.
+        a0_of_T: with the duration free, the map ``T (B,) -> a0 (B, 6, n+1)`` (the completed boundary
+            part depends on T); then ``log T`` is a variable too and the objective is
+            ``J_s + alpha_t T`` (``alpha_t T`` as the residual ``sqrt(alpha_t T)``; its T-derivatives
+            by central differences in ``log T``). None: T fixed.
+        alpha_t: time weight [energy units / s] (free T only).
+        T_bounds: ``(T_min, T_max)`` [s] of a free T.
 
     Returns:
         :class:`PolishResult` (the pose is *not* yet refined to tolerance: run ``gauss_newton``).
     """
     B, _, n_c = c0.shape
     nv = 6 * n_c
+    free_T = a0_of_T is not None
+    nx = nv + int(free_T)
     f64 = torch.float64
     nodes, weights = gauss_legendre(s * (M.shape[1] - 1) + 1, f64)
     sw = weights.sqrt()
@@ -152,53 +164,68 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     gamma = christoffel(W)
     Winv = torch.linalg.inv(W)
     g_inv = torch.linalg.inv(g_target)
+    lo, hi = math.log(T_bounds[0]), math.log(T_bounds[1])
+    h_t = 1e-5  # central-difference step in log T
 
-    def resid(c: Tensor, idx: Tensor) -> Tensor:
-        return _residuals(a0[idx] + c @ M, T[idx], L[idx], s, nodes, sw)
+    def base(Tv: Tensor) -> Tensor:
+        return a0_of_T(Tv) if free_T else a0
 
-    def merit(c: Tensor, idx: Tensor, rho: Tensor) -> tuple[Tensor, Tensor]:
-        J = resid(c, idx).square().sum(-1)
-        r, _ = pose_jacobian(a0[idx] + c @ M, T[idx], g_inv[idx], n_steps, M, with_jacobian=False)
-        rw = (r * (W[idx] @ r.unsqueeze(-1)).squeeze(-1)).sum(-1).clamp_min(0).sqrt()
+    def pose_res(c: Tensor, Tv: Tensor) -> Tensor:
+        return pose_jacobian(base(Tv) + c @ M, Tv, g_inv, n_steps, M, with_jacobian=False)[0]
+
+    def merit(c: Tensor, Tv: Tensor, rho: Tensor) -> tuple[Tensor, Tensor]:
+        J = _residuals(base(Tv) + c @ M, Tv, L, s, nodes, sw).square().sum(-1) + alpha_t * Tv * free_T
+        r = pose_res(c, Tv)
+        rw = (r * (W @ r.unsqueeze(-1)).squeeze(-1)).sum(-1).clamp_min(0).sqrt()
         return J + rho * rw, J
 
-    every = torch.arange(B)
-    c = c0.clone()
-    J0 = resid(c, every).square().sum(-1)
+    c, T = c0.clone(), T.clone()
+    J0 = merit(c, T, torch.zeros(B, dtype=f64))[1]
     J = J0.clone()
     mu = torch.full((B,), mu0, dtype=f64)
     rho = torch.zeros(B, dtype=f64)
     iters = torch.zeros(B, dtype=torch.int64)
     for _ in range(iterations):
-        idx = every
-        ca = c[idx]
-        a = a0[idx] + ca @ M
-        R0, JR = residual_jacobian(a, T[idx], L[idx], s, M, nodes, sw, gamma[idx])  # (b, m), (b, m, nv)
-        r, Jp = pose_jacobian(a, T[idx], g_inv[idx], n_steps, M)  # (b, 6), (b, 6, nv)
+        a = base(T) + c @ M
+        R0, JR = residual_jacobian(a, T, L, s, M, nodes, sw, gamma)  # (B, m), (B, m, nv)
+        r, Jp = pose_jacobian(a, T, g_inv, n_steps, M)  # (B, 6), (B, 6, nv)
+        if free_T:  # log T column by central differences; the time term as one more residual
+            Tp, Tm = T * math.exp(h_t), T * math.exp(-h_t)
+            dR = (_residuals(base(Tp) + c @ M, Tp, L, s, nodes, sw)
+                  - _residuals(base(Tm) + c @ M, Tm, L, s, nodes, sw)) / (2 * h_t)
+            dr = (pose_res(c, Tp) - pose_res(c, Tm)) / (2 * h_t)
+            rt = (alpha_t * T).sqrt()
+            JR = torch.cat((torch.cat((JR, dR[..., None]), -1),
+                            torch.cat((torch.zeros(B, 1, nv, dtype=f64), 0.5 * rt[:, None, None]), -1)), 1)
+            R0 = torch.cat((R0, rt[:, None]), -1)
+            Jp = torch.cat((Jp, dr[..., None]), -1)
         H = JR.transpose(-1, -2) @ JR
         g = (JR.transpose(-1, -2) @ R0.unsqueeze(-1)).squeeze(-1)
         dH = torch.diagonal(H, dim1=-2, dim2=-1).clamp_min(1e-12 * H.diagonal(dim1=-2, dim2=-1).amax(-1, keepdim=True))
-        K = torch.zeros(len(idx), nv + 6, nv + 6, dtype=f64)
-        K[:, :nv, :nv] = H + (mu[idx, None] * dH).diag_embed()
-        K[:, :nv, nv:] = Jp.transpose(-1, -2)
-        K[:, nv:, :nv] = Jp
-        rhs = torch.cat((-g, -r), -1)
-        sol = torch.linalg.solve(K, rhs.unsqueeze(-1)).squeeze(-1)
-        step, lam = sol[:, :nv], sol[:, nv:]
-        # exact-penalty weight: above the multipliers' size in the W^-1 norm of r's dual
-        lam_w = (lam * (Winv[idx] @ lam.unsqueeze(-1)).squeeze(-1)).sum(-1).clamp_min(0).sqrt()
-        rho[idx] = torch.maximum(rho[idx], 2.0 * lam_w)
-        m_old, _ = merit(ca, idx, rho[idx])
-        cand = ca + step.reshape(ca.shape)
-        # second-order correction (against the Maratos effect): a minimum-norm step back onto the
-        # pose constraint with the current Jacobian, so the merit sees the curvature of r
-        r_c, _ = pose_jacobian(a0[idx] + cand @ M, T[idx], g_inv[idx], n_steps, M, with_jacobian=False)
-        soc = Jp.transpose(-1, -2) @ torch.linalg.solve(Jp @ Jp.transpose(-1, -2), r_c.unsqueeze(-1))
-        cand = cand - soc.squeeze(-1).reshape(ca.shape)
-        m_new, J_new = merit(cand, idx, rho[idx])
+        K = torch.zeros(B, nx + 6, nx + 6, dtype=f64)
+        K[:, :nx, :nx] = H + (mu[:, None] * dH).diag_embed()
+        K[:, :nx, nx:] = Jp.transpose(-1, -2)
+        K[:, nx:, :nx] = Jp
+        sol = torch.linalg.solve(K, torch.cat((-g, -r), -1).unsqueeze(-1)).squeeze(-1)
+        step, lam = sol[:, :nx], sol[:, nx:]
+        # exact-penalty weight: above the multipliers' size in the W^-1 norm (dual to |r|_W)
+        lam_w = (lam * (Winv @ lam.unsqueeze(-1)).squeeze(-1)).sum(-1).clamp_min(0).sqrt()
+        rho = torch.maximum(rho, 2.0 * lam_w)
+        m_old, _ = merit(c, T, rho)
+        cand = c + step[:, :nv].reshape(c.shape)
+        T_c = T
+        if free_T:  # at most a 30 % change of T per step, inside the bounds
+            T_c = torch.exp((T.log() + step[:, nv].clamp(-0.3, 0.3)).clamp(lo, hi))
+        # second-order correction (against the Maratos effect): a minimum-norm step in c back onto
+        # the pose constraint with the current Jacobian, so the merit sees the curvature of r
+        Jc = Jp[..., :nv]
+        soc = Jc.transpose(-1, -2) @ torch.linalg.solve(Jc @ Jc.transpose(-1, -2), pose_res(cand, T_c).unsqueeze(-1))
+        cand = cand - soc.squeeze(-1).reshape(c.shape)
+        m_new, J_new = merit(cand, T_c, rho)
         ok = torch.isfinite(m_new) & (m_new < m_old)
-        c[idx] = torch.where(ok[:, None, None], cand, ca)
-        J[idx] = torch.where(ok, J_new, J[idx])
-        mu[idx] = torch.where(ok, mu[idx] * 0.1, mu[idx] * 10.0).clamp(1e-12, 1e6)
-        iters[idx] += ok.long()
-    return PolishResult(c=c, energy=J, initial_energy=J0, iterations=iters)
+        c = torch.where(ok[:, None, None], cand, c)
+        T = torch.where(ok, T_c, T)
+        J = torch.where(ok, J_new, J)
+        mu = torch.where(ok, mu * 0.1, mu * 10.0).clamp(1e-12, 1e6)
+        iters += ok.long()
+    return PolishResult(c=c, energy=J, initial_energy=J0, iterations=iters, T=T)

@@ -155,10 +155,10 @@ def test_merge_adds_rows_to_an_earlier_result(result, tmp_path):
     shutil.copytree(out_dir, out)
     ckpt = res["settings"]["checkpoint"]
     base = ["bench", "methods", "--checkpoint", ckpt, "--families", ",".join(FAMS), "--threads", "1",
-            "--traj-per-cell", "1", "--out", str(out), "--merge", "--methods", "polish"]
+            "--traj-per-cell", "1", "--out", str(out), "--merge", "--methods", "polish,polish-free"]
     assert main(base + ["--n", str(N)]) == 0
     new = json.loads((out / "methods.json").read_text())
-    assert list(new["methods"]) == ["ours", "refine", "polish", "opt", "opt-free"]
+    assert list(new["methods"]) == ["ours", "refine", "polish", "polish-free", "opt", "opt-free"]
     assert new["commands"][0] == res["command"] and len(new["commands"]) == 2
     for fam in FAMS:
         for m in METHODS:
@@ -167,6 +167,6 @@ def test_merge_adds_rows_to_an_earlier_result(result, tmp_path):
         assert new["samples"][fam]["polish"]["T"] == res["samples"][fam]["ours"]["T"]
         for e_pol, e_ref in zip(new["samples"][fam]["polish"]["energy"], res["samples"][fam]["refine"]["energy"]):
             assert e_pol <= e_ref * (1 + 1e-6)
-    assert "energy-refined / optimal" in (out / "methods.md").read_text()
+    assert "Ours + energy refinement / optimal" in (out / "methods.md").read_text()
     assert main(base + ["--n", str(N + 1)]) == 2  # other problems: refused, nothing written
     assert json.loads((out / "methods.json").read_text()) == new

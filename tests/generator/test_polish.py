@@ -109,3 +109,18 @@ def test_energy_refinement_in_float32(model):
     ps = problems("WC", "MM", 3, seed=5, dtype=torch.float32)
     poly, info = model.plan(ps.boundary(), ps.W, refine="energy", return_info=True, warn=False)
     assert poly.dtype == torch.float32 and bool(info.converged.all())
+
+
+def test_optimal_refinement_moves_T_and_lowers_the_objective(model):
+    """refine="optimal": J_3 + alpha_t T over coefficients and T; the plan and the proposal agree."""
+    ps = problems("WCB", "MM", 4, seed=9)
+    bd = ps.boundary()
+    pose_only = model.plan(bd, ps.W, refine=True, warn=False)
+    best, info = model.plan(bd, ps.W, refine="optimal", return_info=True, warn=False, alpha_t=50.0)
+    obj = lambda p: p.energy(ps.W, 3) + 50.0 * p.T  # noqa: E731
+    assert bool(info.converged.all()) and info.polished
+    assert not torch.allclose(best.T, pose_only.T) and bool((best.T <= model.cfg.limits.T_max).all())
+    assert float(obj(best).mean()) < 0.9 * float(obj(pose_only).mean())
+    prop = model.propose(bd, ps.W, refine="optimal", warn=False, alpha_t=50.0)
+    torch.testing.assert_close(prop.plan().normalized, best.normalized, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(prop.T, best.T, rtol=1e-12, atol=0)
