@@ -34,7 +34,7 @@ from pathlib import Path
 
 from se3gym.bench.common import machine_info, markdown_table, write_results
 from se3gym.bench.methods import (
-    COLUMNS, add_common_args, benchmark_problems, cell, command_line, figures, mean_std, parse_list,
+    COLUMNS, _fmt, add_common_args, benchmark_problems, cell, command_line, figures, mean_std, parse_list,
     settings,
 )
 
@@ -108,9 +108,23 @@ def evaluate(gen, families, n: int, seed: int, n_steps: int, n_points: int) -> d
     return rec
 
 
+#: figures also given as medians: their means are dominated by the few WB/WCB problems with huge energies
+MEDIANS = (("energy", "Energy (median)"), ("pose", "Pose (median)"))
+HEADER = ["Model"] + [c for _, c in FIGS] + [c for _, c in MEDIANS]
+
+
+def _median(values) -> str:
+    import numpy as np
+
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    return _fmt(float(np.median(v))) if v.size else "nan"
+
+
 def _table(names, labels, records) -> str:
-    rows = [[labels[v]] + [cell(records[v][k]) for k, _ in FIGS] for v in names if v in records]
-    return markdown_table(["Model"] + [c for _, c in FIGS], rows)
+    rows = [[labels[v]] + [cell(records[v][k]) for k, _ in FIGS] + [_median(records[v][k]) for k, _ in MEDIANS]
+            for v in names if v in records]
+    return markdown_table(HEADER, rows)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -136,7 +150,9 @@ def run(args: argparse.Namespace) -> int:
                                  threads=args.threads)
         t0 = time.perf_counter()
         metrics, gen = train(run_cfg, resume=args.resume, log=lambda msg: None)
-        training[v] = {"wall_s": time.perf_counter() - t0, "last_metrics": metrics, "config": run_cfg.to_dict()}
+        # the run's own clock (summed over resumed invocations), else this call's
+        wall = float(metrics.get("elapsed_s", time.perf_counter() - t0)) if isinstance(metrics, dict) else time.perf_counter() - t0
+        training[v] = {"wall_s": wall, "last_metrics": metrics, "config": run_cfg.to_dict()}
         torch.set_num_threads(args.threads)
         records[v] = evaluate(gen, families, args.n, args.seed, args.n_steps, args.n_points)
         print(f"{labels[v]}: trained {args.steps} steps in {training[v]['wall_s']:.0f} s; "
@@ -146,6 +162,9 @@ def run(args: argparse.Namespace) -> int:
         records["checkpoint"] = evaluate(load_generator(args.checkpoint), families, args.n, args.seed,
                                          args.n_steps, args.n_points)
     summary = {v: {k: dict(zip(("mean", "std"), mean_std(records[v][k]))) for k, _ in FIGS} for v in records}
+    for v in records:
+        for k, _ in MEDIANS:
+            summary[v][k]["median"] = float(_median(records[v][k]))
     extra = ["checkpoint"] if "checkpoint" in records else []
     md = [f"# Ablation and model variants\n\nCommand: `{command_line('ablation', args)}`\n\n"
           f"Each variant: `{args.config}` with one change, trained "

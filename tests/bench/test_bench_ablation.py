@@ -68,6 +68,6 @@ def test_ablation_runner_trains_and_tabulates(tmp_path):
     assert any(not torch.equal(w_full[k], w_nodyn[k]) for k in w_full)  # the loss change changed training
     assert max(res["samples"]["full"]["bnd"]) < 1e-12 and min(res["samples"]["soft"]["bnd"]) > 1e-8
     loss_t, model_t = tables((out / "ablation.md").read_text())
-    assert loss_t[0] == ["Model"] + [c for _, c in ablation.FIGS]
+    assert loss_t[0] == ablation.HEADER and "Energy (median)" in ablation.HEADER
     assert [r[0] for r in loss_t[1:]] == ["Ours (FiLM)", "w/o c_dyn"]
     assert [r[0] for r in model_t[1:]] == ["Ours (FiLM)", "Ours (low-rank)", "Soft (FiLM)"]
