@@ -268,6 +268,46 @@ def _objective(rec: dict) -> np.ndarray:
 
 
 MERGE_KEYS = ("n", "seed", "n_steps", "n_points")
+#: settings a cached (family, method) record must share with the run that reuses it
+CACHE_KEYS = MERGE_KEYS + ("max_iter", "opt_max_iter", "pinn_steps")
+
+
+class _Cache:
+    """Per-(family, method) records of an interrupted run in ``OUT/methods.partial.json``, written
+    atomically after each one; a rerun with the same problems, budgets and checkpoint reuses them
+    (so a long run resumes), and a finished run removes the file."""
+
+    def __init__(self, path: Path, args: argparse.Namespace):
+        import json
+
+        self.path = path
+        self.key = {k: getattr(args, k) for k in CACHE_KEYS}
+        self.key["checkpoint_sha256"] = checkpoint_info(args.checkpoint)["sha256"]
+        self.data: dict = {}
+        if path.exists():
+            try:
+                old = json.loads(path.read_text())
+            except (OSError, ValueError):
+                old = {}
+            if old.get("key") == self.key:
+                self.data = old.get("records", {})
+                print(f"resuming: {sum(len(v) for v in self.data.values())} (family, method) rows from {path}")
+
+    def get(self, fam: str, m: str):
+        return self.data.get(fam, {}).get(m)
+
+    def put(self, fam: str, m: str, rec: dict) -> dict:
+        import json
+
+        from se3gym.bench.common import atomic_write_text
+
+        self.data.setdefault(fam, {})[m] = rec
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(self.path, json.dumps({"key": self.key, "records": self.data}, default=float))
+        return rec
+
+    def clear(self) -> None:
+        self.path.unlink(missing_ok=True)
 
 
 def _merge(records: dict, methods: list[str], families: list[str], args: argparse.Namespace) -> list[str]:
@@ -376,16 +416,23 @@ def run(args: argparse.Namespace) -> int:
         print(f"{fam} {METHODS[m]}: {summarize(records[fam][m])['success_rate']:.0f}% success "
               f"({time.perf_counter() - t_start:.0f} s so far)", flush=True)
 
+    cache = _Cache(Path(args.out) / "methods.partial.json", args)
     T_ours = {}
     for fam in families:  # the generator rows first: the fixed-T baselines get exactly "Ours"' T
         ps = benchmark_problems(fam, args.n, args.seed)
         records[fam] = {}
         for m in GENERATOR_ROWS:
             if m in methods:
-                records[fam][m] = run_family(gen, m, ps, None, args)
+                records[fam][m] = cache.get(fam, m) or cache.put(fam, m, run_family(gen, m, ps, None, args))
                 done(fam, m)
         T_ours[fam] = records[fam]["ours"]["T"] if "ours" in methods else run_family(gen, "ours", ps, None, args)["T"]
-    tasks = [(fam, m) for fam in families for m in methods if m in SOLVER_FUNCS]
+    tasks = []
+    for fam, m in [(fam, m) for fam in families for m in methods if m in SOLVER_FUNCS]:
+        if cache.get(fam, m) is not None:
+            records[fam][m] = cache.get(fam, m)
+            done(fam, m)
+        else:
+            tasks.append((fam, m))
     if args.workers > 1 and len(tasks) > 1:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
@@ -393,11 +440,12 @@ def run(args: argparse.Namespace) -> int:
         with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = {(fam, m): pool.submit(solver_task, args, fam, m, T_ours[fam]) for fam, m in tasks}
             for (fam, m), fut in futures.items():
-                records[fam][m] = fut.result()
+                records[fam][m] = cache.put(fam, m, fut.result())
                 done(fam, m)
     else:
         for fam, m in tasks:
-            records[fam][m] = run_family(gen, m, benchmark_problems(fam, args.n, args.seed), T_ours[fam], args)
+            records[fam][m] = cache.put(fam, m, run_family(gen, m, benchmark_problems(fam, args.n, args.seed),
+                                                           T_ours[fam], args))
             done(fam, m)
     commands = [command_line("methods", args)]
     if args.merge:
@@ -429,15 +477,16 @@ def run(args: argparse.Namespace) -> int:
               "dimensionless boundary-data error, Pose = |log(gT^-1 g_hat_T)|_W^2, Dyn. viol. = c_dyn.")
     if missing:
         md.append(f"\nNot run (solver missing from se3gym.solvers): {', '.join(METHODS[m] for m in missing)}.")
-    hist = {METHODS[m]: {k: pooled[m][k] for k, _ in plots.HIST_FIGURES} for m in methods}
+    text = "\n".join(md)
+    print(text)
     out = Path(args.out)
+    j, m = write_results(out, "methods", result, text)  # the results first: a plotting failure loses nothing
+    cache.clear()
+    hist = {METHODS[m]: {k: pooled[m][k] for k, _ in plots.HIST_FIGURES} for m in methods}
     plots.histograms(hist, out / "methods_hist.png", title="Per-sample figures, all families")
     if "ours" in methods:
         paths = _traj_paths(gen, families, args.traj_per_cell, args.seed, args.n_steps)
         plots.trajectory_grid(paths, families, PHASES, out / "methods_trajectories.png",
                               title="Ours: same end poses, metric family (rows) x phase (columns)")
-    text = "\n".join(md)
-    print(text)
-    j, m = write_results(out, "methods", result, text)
     print(f"wrote {j}, {m} and the PNGs")
     return 0

@@ -43,9 +43,11 @@ def _bins(values: list[np.ndarray], n: int = 30) -> tuple[np.ndarray, bool]:
     allv = np.concatenate([v[np.isfinite(v)] for v in values]) if values else np.zeros(0)
     if allv.size == 0:
         return np.linspace(0.0, 1.0, n + 1), False
-    pos = allv[allv > 0]
+    pos = allv[(allv > 1e-300) & (allv < 1e300)]  # log axes need finite, normal logarithms
     if pos.size and pos.max() / pos.min() > 100.0:
-        return np.geomspace(pos.min(), pos.max() * (1 + 1e-9), n + 1), True
+        hi = float(pos.max())
+        lo = max(float(pos.min()), hi * 1e-40)  # at most 40 decades: values below land in the first bin
+        return np.geomspace(lo, hi * (1 + 1e-9), n + 1), True
     lo, hi = float(allv.min()), float(allv.max())
     if hi <= lo:  # all values equal: a unit-wide bin around them
         lo, hi = lo - 0.5, hi + 0.5

@@ -170,3 +170,31 @@ def test_merge_adds_rows_to_an_earlier_result(result, tmp_path):
     assert "Ours + energy refinement / optimal" in (out / "methods.md").read_text()
     assert main(base + ["--n", str(N + 1)]) == 2  # other problems: refused, nothing written
     assert json.loads((out / "methods.json").read_text()) == new
+
+
+def test_an_interrupted_run_resumes_from_its_partial_records(result, tmp_path):
+    """Rows in OUT/methods.partial.json from a run with the same settings are reused, not recomputed
+    (their timings come back unchanged); a finished run removes the file; other settings ignore it."""
+    import argparse
+
+    _, res, _ = result
+    ckpt = res["settings"]["checkpoint"]
+    out = tmp_path / "out"
+    cmd = ["bench", "methods", "--checkpoint", ckpt, "--n", str(N), "--families", ",".join(FAMS), "--methods",
+           "ours,opt", "--max-iter", "2", "--opt-max-iter", "2", "--threads", "1", "--traj-per-cell", "1",
+           "--out", str(out)]
+    p = argparse.ArgumentParser()
+    methods.build_parser(p)
+    cache = methods._Cache(out / "methods.partial.json", p.parse_args(cmd[2:]))
+    fake = dict(res["samples"]["WC"]["opt"], time_s=[123.0] * N)
+    cache.put("WC", "opt", fake)
+    assert (out / "methods.partial.json").exists()
+    assert main(cmd) == 0
+    new = json.loads((out / "methods.json").read_text())
+    assert new["samples"]["WC"]["opt"]["time_s"] == [123.0] * N  # reused
+    assert new["samples"]["W0"]["opt"]["time_s"] != [123.0] * N
+    assert not (out / "methods.partial.json").exists()
+    other = methods._Cache(out / "methods.partial.json", p.parse_args(cmd[2:] + ["--pinn-steps", "7"]))
+    cache.put("WC", "opt", fake)
+    assert methods._Cache(out / "methods.partial.json", p.parse_args(cmd[2:] + ["--pinn-steps", "7"])).get("WC", "opt") is None
+    assert other.get("WC", "opt") is None

@@ -33,3 +33,13 @@ def test_plots_write_pngs(tmp_path):
     paths = {("W0", "RR"): rng.random((2, 9, 3)), ("WH", "MM"): rng.random((1, 9, 3))}
     assert is_png(plots.trajectory_grid(paths, ["W0", "WH"], ["RR", "RM", "MM"], tmp_path / "sub" / "g.png"))
     assert is_png(plots.speed_plot([1, 4, 16], {"plan": [1e-3, 2e-3, 5e-3]}, {"opt": 2.0}, tmp_path / "s.png"))
+
+
+def test_histograms_survive_extreme_values(tmp_path):
+    """Diverged baselines give values near the float limits (a 77-minute benchmark run once died
+    here in matplotlib's log-axis tick code, before writing its results)."""
+    extreme = {"X": {"pose": np.array([1e-320, 1e-30, 1.0, 1e308, np.inf]), "energy": np.array([0.0, 1e300, 1e305, 2.0]),
+                     "T": np.array([1.0, 2.0]), "dyn": np.array([0.0, 5e-324, 1e250])}}
+    assert is_png(plots.histograms(extreme, tmp_path / "x.png"))
+    edges, log = plots._bins([np.array([1e-320, 1e-5, 1.0, 1e308])])
+    assert log and np.all(np.isfinite(edges)) and edges[0] >= 1e-300 * 0.99
