@@ -36,6 +36,10 @@ from se3gym.trajectory import T_EPS, T_MAX, TwistPolynomial
 from se3gym.trajectory.jets import gauss_legendre
 
 
+E_OK = 1e-2  # pose error |r|_W^2 an iterate may have and still be returned (the pose refinement after
+# the polish converges from the network's own errors, which reach ~0.3)
+
+
 @dataclass
 class PolishResult:
     """Outcome of :func:`polish_energy`.
@@ -44,7 +48,8 @@ class PolishResult:
         c: (B, 6, n_c) polished coefficients (float64).
         energy: (B,) ``J_s`` at ``c`` (plus ``alpha_t T`` when T is free).
         initial_energy: (B,) ``J_s`` at the start.
-        iterations: (B,) int64 accepted steps per problem.
+        iterations: (B,) int64 accepted steps per problem (the result is the accepted iterate of
+            lowest objective whose pose error stays within max(10x the start's, E_OK), or the start).
         T: (B,) durations [s] after the polish (the given ones when T is fixed).
     """
 
@@ -173,15 +178,20 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     def pose_res(c: Tensor, Tv: Tensor) -> Tensor:
         return pose_jacobian(base(Tv) + c @ M, Tv, g_inv, n_steps, M, with_jacobian=False)[0]
 
-    def merit(c: Tensor, Tv: Tensor, rho: Tensor) -> tuple[Tensor, Tensor]:
+    def merit(c: Tensor, Tv: Tensor, rho: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(merit, objective, |r|_W^2)."""
         J = _residuals(base(Tv) + c @ M, Tv, L, s, nodes, sw).square().sum(-1) + alpha_t * Tv * free_T
         r = pose_res(c, Tv)
-        rw = (r * (W @ r.unsqueeze(-1)).squeeze(-1)).sum(-1).clamp_min(0).sqrt()
-        return J + rho * rw, J
+        e = (r * (W @ r.unsqueeze(-1)).squeeze(-1)).sum(-1).clamp_min(0)
+        return J + rho * e.sqrt(), J, e
 
     c, T = c0.clone(), T.clone()
-    J0 = merit(c, T, torch.zeros(B, dtype=f64))[1]
+    _, J0, e0 = merit(c, T, torch.zeros(B, dtype=f64))
     J = J0.clone()
+    # the best iterate near the pose constraint (the exact-penalty weight is only estimated from the
+    # multipliers, so an accepted step can trade pose error for energy): what is returned
+    e_ok = torch.maximum(10.0 * e0, torch.full_like(e0, E_OK))
+    best_c, best_T, best_J = c.clone(), T.clone(), J0.clone()
     mu = torch.full((B,), mu0, dtype=f64)
     rho = torch.zeros(B, dtype=f64)
     iters = torch.zeros(B, dtype=torch.int64)
@@ -211,7 +221,7 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
         # exact-penalty weight: above the multipliers' size in the W^-1 norm (dual to |r|_W)
         lam_w = (lam * (Winv @ lam.unsqueeze(-1)).squeeze(-1)).sum(-1).clamp_min(0).sqrt()
         rho = torch.maximum(rho, 2.0 * lam_w)
-        m_old, _ = merit(c, T, rho)
+        m_old, _, _ = merit(c, T, rho)
         cand = c + step[:, :nv].reshape(c.shape)
         T_c = T
         if free_T:  # at most a 30 % change of T per step, inside the bounds
@@ -221,11 +231,15 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
         Jc = Jp[..., :nv]
         soc = Jc.transpose(-1, -2) @ torch.linalg.solve(Jc @ Jc.transpose(-1, -2), pose_res(cand, T_c).unsqueeze(-1))
         cand = cand - soc.squeeze(-1).reshape(c.shape)
-        m_new, J_new = merit(cand, T_c, rho)
+        m_new, J_new, e_new = merit(cand, T_c, rho)
         ok = torch.isfinite(m_new) & (m_new < m_old)
         c = torch.where(ok[:, None, None], cand, c)
         T = torch.where(ok, T_c, T)
         J = torch.where(ok, J_new, J)
+        better = ok & (J_new < best_J) & (e_new <= e_ok)
+        best_c = torch.where(better[:, None, None], cand, best_c)
+        best_T = torch.where(better, T_c, best_T)
+        best_J = torch.where(better, J_new, best_J)
         mu = torch.where(ok, mu * 0.1, mu * 10.0).clamp(1e-12, 1e6)
         iters += ok.long()
-    return PolishResult(c=c, energy=J, initial_energy=J0, iterations=iters, T=T)
+    return PolishResult(c=best_c, energy=best_J, initial_energy=J0, iterations=iters, T=best_T)
