@@ -45,9 +45,13 @@ def _bins(values: list[np.ndarray], n: int = 30) -> tuple[np.ndarray, bool]:
         return np.linspace(0.0, 1.0, n + 1), False
     pos = allv[(allv > 1e-300) & (allv < 1e300)]  # log axes need finite, normal logarithms
     if pos.size and pos.max() / pos.min() > 100.0:
-        hi = float(pos.max())
-        lo = max(float(pos.min()), hi * 1e-40)  # at most 40 decades: values below land in the first bin
-        return np.geomspace(lo, hi * (1 + 1e-9), n + 1), True
+        # at most 30 decades either side of the median (diverged baselines reach 1e260, beyond what
+        # matplotlib's log ticks survive); values outside land in the end bins
+        med = float(np.median(pos))
+        lo = max(float(pos.min()), med * 1e-30)
+        hi = min(float(pos.max()), med * 1e30, 1e200)
+        if hi / lo > 100.0:
+            return np.geomspace(lo, hi * (1 + 1e-9), n + 1), True
     lo, hi = float(allv.min()), float(allv.max())
     if hi <= lo:  # all values equal: a unit-wide bin around them
         lo, hi = lo - 0.5, hi + 0.5
@@ -79,7 +83,9 @@ def histograms(samples: Mapping[str, Mapping[str, Sequence[float]]], path: Path,
                 continue
             shown = np.clip(v, bins[0], bins[-1]) if log else v  # zeros land in the lowest log bin
             ax.hist(shown, bins=bins, histtype="step", lw=1.5, color=colors[i % 10], label=m)
-            ax.axvline(float(v.mean()), color="red" if len(data) == 1 else colors[i % 10], ls="--", lw=1.0)
+            mean = float(v.mean())
+            if bins[0] <= mean <= bins[-1]:  # a mean far outside (diverged samples) would break the axis
+                ax.axvline(mean, color="red" if len(data) == 1 else colors[i % 10], ls="--", lw=1.0)
         if log:
             ax.set_xscale("log")
         ax.set_xlabel(label)

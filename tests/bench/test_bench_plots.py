@@ -38,8 +38,12 @@ def test_plots_write_pngs(tmp_path):
 def test_histograms_survive_extreme_values(tmp_path):
     """Diverged baselines give values near the float limits (a 77-minute benchmark run once died
     here in matplotlib's log-axis tick code, before writing its results)."""
-    extreme = {"X": {"pose": np.array([1e-320, 1e-30, 1.0, 1e308, np.inf]), "energy": np.array([0.0, 1e300, 1e305, 2.0]),
+    extreme = {"X": {"pose": np.array([1e-320, 1e-30, 1.0, 1e308, np.inf]),
+                     "energy": np.array([0.0, 3.5, 40.0, 2.5e261, 1e300, 1e305, 2.0]),
                      "T": np.array([1.0, 2.0]), "dyn": np.array([0.0, 5e-324, 1e250])}}
     assert is_png(plots.histograms(extreme, tmp_path / "x.png"))
+    # the case that broke: a baseline's energies up to 1e261 beside sane ones (its mean far off the axis)
+    diverged = {"ours": {"energy": np.array([2.3, 100.0, 5000.0])}, "bvp": {"energy": np.array([3.5, 2.5e261])}}
+    assert is_png(plots.histograms(diverged, tmp_path / "d.png", figures=[("energy", "J")]))
     edges, log = plots._bins([np.array([1e-320, 1e-5, 1.0, 1e308])])
     assert log and np.all(np.isfinite(edges)) and edges[0] >= 1e-300 * 0.99
