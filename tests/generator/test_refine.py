@@ -20,7 +20,7 @@ def test_linearized_jacobian_matches_autograd(model):
     bd, W = _flatten(ps.boundary(), ps.W, torch.Size([3]))
     with torch.no_grad():
         out = model.raw(bd, W)
-    steps = [_refine(model, out, bd, W, tol=0.0, max_iter=1, jacobian=j).c - out["c"] for j in ("linearized", "autograd")]
+    steps = [_refine(model, out, bd, W, tol=0.0, max_iter=1, jacobian=j)[0].c - out["c"] for j in ("linearized", "autograd")]
     rel = (steps[0] - steps[1]).norm() / steps[1].norm()
     assert float(rel) < 1e-3
 

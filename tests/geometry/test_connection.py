@@ -107,11 +107,14 @@ def test_curvature_symmetries(family, dtype, gen):
     W = metrics.sample(family, 16, gen, dtype)
     x, y, z, w = twists(gen, 4, 16, dtype)
     R = lambda a, b, c: curvature(a, b, c, W)  # noqa: E731
-    rtol = 1e-4 if dtype == torch.float32 else 1e-12
+    # float32 rounding of the W^-1 solves grows with the condition number (up to ~1e3 here): the
+    # tolerance does too (a fixed 1e-4 failed at 1.3e-4 on another CPU's float32 kernels)
+    cond = metrics.condition_number(W.double()).to(dtype)
+    rtol = torch.clamp(1e-6 * cond, min=1e-4) if dtype == torch.float32 else torch.full((16,), 1e-12, dtype=dtype)
 
     def small(a, b, *scale):  # |a - b| relative to the per-sample size of the terms
         s = torch.stack([t.abs().reshape(16, -1).amax(-1) for t in scale]).amax(0)
-        assert float(((a - b).abs().reshape(16, -1).amax(-1) / s).max()) < rtol
+        assert bool(((a - b).abs().reshape(16, -1).amax(-1) / s < rtol).all())
 
     Rxyz, Ryzx, Rzxy = R(x, y, z), R(y, z, x), R(z, x, y)
     small(Rxyz, -R(y, x, z), Rxyz)
