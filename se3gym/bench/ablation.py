@@ -113,16 +113,16 @@ MEDIANS = (("energy", "Energy (median)"), ("pose", "Pose (median)"))
 HEADER = ["Model"] + [c for _, c in FIGS] + [c for _, c in MEDIANS]
 
 
-def _median(values) -> str:
+def _median(values) -> float:
     import numpy as np
 
     v = np.asarray(values, dtype=float)
     v = v[np.isfinite(v)]
-    return _fmt(float(np.median(v))) if v.size else "nan"
+    return float(np.median(v)) if v.size else float("nan")
 
 
 def _table(names, labels, records) -> str:
-    rows = [[labels[v]] + [cell(records[v][k]) for k, _ in FIGS] + [_median(records[v][k]) for k, _ in MEDIANS]
+    rows = [[labels[v]] + [cell(records[v][k]) for k, _ in FIGS] + [_fmt(_median(records[v][k])) for k, _ in MEDIANS]
             for v in names if v in records]
     return markdown_table(HEADER, rows)
 
@@ -151,7 +151,7 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         metrics, gen = train(run_cfg, resume=args.resume, log=lambda msg: None)
         # the run's own clock (summed over resumed invocations), else this call's
-        wall = float(metrics.get("elapsed_s", time.perf_counter() - t0)) if isinstance(metrics, dict) else time.perf_counter() - t0
+        wall = float(metrics.get("elapsed_s", time.perf_counter() - t0))
         training[v] = {"wall_s": wall, "last_metrics": metrics, "config": run_cfg.to_dict()}
         torch.set_num_threads(args.threads)
         records[v] = evaluate(gen, families, args.n, args.seed, args.n_steps, args.n_points)
@@ -164,7 +164,7 @@ def run(args: argparse.Namespace) -> int:
     summary = {v: {k: dict(zip(("mean", "std"), mean_std(records[v][k]))) for k, _ in FIGS} for v in records}
     for v in records:
         for k, _ in MEDIANS:
-            summary[v][k]["median"] = float(_median(records[v][k]))
+            summary[v][k]["median"] = _median(records[v][k])
     extra = ["checkpoint"] if "checkpoint" in records else []
     md = [f"# Ablation and model variants\n\nCommand: `{command_line('ablation', args)}`\n\n"
           f"Each variant: `{args.config}` with one change, trained "

@@ -74,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from se3gym.generator import Generator
+    from se3gym.geometry import metrics
 
     for name in ("batch", "repeats", "threads"):
         if getattr(args, name) < 1:
@@ -99,8 +100,7 @@ def run(args: argparse.Namespace) -> int:
     t_single_energy = _best(lambda: gen.plan(one_bd, one_W, refine="energy", warn=False), args.repeats)
     pose_refined, info = gen.plan(bd, W, refine=True, return_info=True, warn=False)
     energy_refined, info_e = gen.plan(bd, W, refine="energy", return_info=True, warn=False)
-    W64 = W.double()
-    W64 = 0.5 * (W64 + W64.transpose(-1, -2))  # float32 W is symmetric only to float32 rounding
+    W64 = metrics.regularize(W.double())  # float32 W is symmetric only to float32 rounding
     J_pose = pose_refined.to(torch.float64).energy(W64, gen.s)
     J_energy = energy_refined.to(torch.float64).energy(W64, gen.s)
     result = {

@@ -45,7 +45,8 @@ SOLVER_FUNCS = {"opt": "optimize", "opt-free": "optimize", "bvp": "bvp_opt", "pi
 COLUMNS = (("energy", "Energy"), ("el", "E.L. (RMS)"), ("bnd", "Vel/Acc"), ("pose", "Pose"),
            ("T", "T [s]"), ("dyn", "Dyn. viol."), ("time_s", "Solve time [s]"))
 ALPHA_T = 50.0  # the reference optimizer's default time weight (objective J_3 + alpha_t T)
-GENERATOR_ROWS = ("ours", "refine", "polish", "polish-free")
+#: the generator's rows and the ``refine`` argument of ``Generator.plan`` each runs with
+GENERATOR_ROWS = {"ours": False, "refine": True, "polish": "energy", "polish-free": "optimal"}
 
 
 def add_common_args(parser: argparse.ArgumentParser, n_default: int, n_help: str = "problems per metric family",
@@ -174,7 +175,7 @@ def run_family(gen, method: str, ps, T_ours, args) -> dict[str, list]:
     s, lim, bd, W = gen.s, gen.cfg.limits, ps.boundary(), ps.W
     plans, success, times, reasons = [], [], [], []
     fn = None if method in GENERATOR_ROWS else solver(method)
-    mode = {"ours": False, "refine": True, "polish": "energy", "polish-free": "optimal"}.get(method)
+    mode = GENERATOR_ROWS.get(method)
     if fn is None:  # untimed warm-up: first-call costs (lazy compilation, allocations) are not solve time
         gen.plan(bd[:1], W[:1], refine=mode, warn=False)
     for i in range(len(ps)):
@@ -277,12 +278,12 @@ class _Cache:
     atomically after each one; a rerun with the same problems, budgets and checkpoint reuses them
     (so a long run resumes), and a finished run removes the file."""
 
-    def __init__(self, path: Path, args: argparse.Namespace):
+    def __init__(self, path: Path, args: argparse.Namespace, checkpoint_sha256: str | None = None):
         import json
 
         self.path = path
         self.key = {k: getattr(args, k) for k in CACHE_KEYS}
-        self.key["checkpoint_sha256"] = checkpoint_info(args.checkpoint)["sha256"]
+        self.key["checkpoint_sha256"] = checkpoint_sha256 or checkpoint_info(args.checkpoint)["sha256"]
         self.data: dict = {}
         if path.exists():
             try:
@@ -310,7 +311,8 @@ class _Cache:
         self.path.unlink(missing_ok=True)
 
 
-def _merge(records: dict, methods: list[str], families: list[str], args: argparse.Namespace) -> list[str]:
+def _merge(records: dict, methods: list[str], families: list[str], args: argparse.Namespace,
+           checkpoint_sha256: str) -> list[str]:
     """Add the rows of ``args.out/methods.json`` that this run did not compute to ``records`` (in
     place); the earlier run must have the same problems, discretization and checkpoint. Returns its
     command(s)."""
@@ -324,7 +326,7 @@ def _merge(records: dict, methods: list[str], families: list[str], args: argpars
         if old["settings"].get(k) != getattr(args, k):
             raise ValueError(f"--merge: {path} was made with {k} = {old['settings'].get(k)!r}, this run has "
                              f"{getattr(args, k)!r}; the rows would not be comparable")
-    if old["checkpoint"].get("sha256") != checkpoint_info(args.checkpoint).get("sha256"):
+    if old["checkpoint"].get("sha256") != checkpoint_sha256:
         raise ValueError(f"--merge: {path} was made with another generator checkpoint")
     missing = [f for f in families if f not in old["samples"]]
     if missing:
@@ -416,7 +418,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"{fam} {METHODS[m]}: {summarize(records[fam][m])['success_rate']:.0f}% success "
               f"({time.perf_counter() - t_start:.0f} s so far)", flush=True)
 
-    cache = _Cache(Path(args.out) / "methods.partial.json", args)
+    ckpt = checkpoint_info(args.checkpoint)
+    cache = _Cache(Path(args.out) / "methods.partial.json", args, ckpt["sha256"])
     T_ours = {}
     for fam in families:  # the generator rows first: the fixed-T baselines get exactly "Ours"' T
         ps = benchmark_problems(fam, args.n, args.seed)
@@ -449,7 +452,7 @@ def run(args: argparse.Namespace) -> int:
             done(fam, m)
     commands = [command_line("methods", args)]
     if args.merge:
-        commands = _merge(records, methods, families, args) + commands
+        commands = _merge(records, methods, families, args, ckpt["sha256"]) + commands
         methods = [m for m in METHODS if m in records[families[0]]]
     records = {fam: {m: records[fam][m] for m in methods} for fam in families}  # table order
     summary = {fam: {m: summarize(records[fam][m]) for m in methods} for fam in families}
@@ -457,7 +460,7 @@ def run(args: argparse.Namespace) -> int:
     summary["all"] = {m: summarize(pooled[m]) for m in methods}
     head = table([("all", METHODS[m], summary["all"][m]) for m in methods])
     per_family = table([(f, METHODS[m], summary[f][m]) for f in families for m in methods])
-    result = {"machine": machine_info(), "checkpoint": checkpoint_info(args.checkpoint),
+    result = {"machine": machine_info(), "checkpoint": ckpt,
               "command": " && ".join(commands), "commands": commands, "settings": settings(args),
               "methods": {m: METHODS[m] for m in methods}, "families": families, "summary": summary,
               "samples": records, "wall_s": time.perf_counter() - t_start}

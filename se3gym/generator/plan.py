@@ -194,20 +194,32 @@ def _flatten(bd: Boundary, W: Tensor, batch: torch.Size) -> tuple[Boundary, Tens
     return Boundary(**fields), W.expand(batch + (6, 6)).reshape(B, 6, 6)
 
 
-def _setup64(gen, out: dict, bd: Boundary) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """Float64 ``(a0, M, c, T, g_rel)`` of the head output: ``a = a0 + c @ M`` (completion is affine
-    in ``c``), ``g_rel`` the re-orthonormalised goal relative to the start."""
+def _completion64(gen, out: dict, bd: Boundary):
+    """Float64 ``(a0, a0_of, M, c, T, g_rel)`` of the head output: ``a = a0_of(T) + c @ M``
+    (completion is affine in ``c``; its boundary part depends on T), ``a0 = a0_of(T)`` at the
+    network's T, ``g_rel`` the re-orthonormalised goal relative to the start."""
     f64 = torch.float64
     g_rel = se3.exp(se3.log(bd.relative().to(f64), check=False))  # re-orthonormalised in float64
     eye = torch.eye(4, dtype=f64).expand_as(g_rel)
     bd64 = Boundary(eye, g_rel, *(getattr(bd, k).to(f64) for k in ("xi0", "xiT", "dxi0", "dxiT")))
     T64, log_g64 = out["T"].to(f64), out["log_g"].to(f64)
     c64 = out["c"].to(f64)
-    a0 = gen.coefficients(torch.zeros_like(c64), bd64, T64, log_g64)
+    zeros = torch.zeros_like(c64)
+
+    def a0_of(T: Tensor) -> Tensor:
+        return gen.coefficients(zeros, bd64, T, log_g64)
+
+    a0 = a0_of(T64)
     n_c = c64.shape[-1]
     probe = torch.zeros(n_c, 6, n_c, dtype=f64)
     probe[:, 0, :] = torch.eye(n_c, dtype=f64)
     M = gen.coefficients(probe, bd64[:1], T64[:1].expand(n_c), log_g64[:1])[:, 0, :] - a0[:1, 0, :]
+    return a0, a0_of, M, c64, T64, g_rel
+
+
+def _setup64(gen, out: dict, bd: Boundary) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Float64 ``(a0, M, c, T, g_rel)``: :func:`_completion64` at the network's duration."""
+    a0, _, M, c64, T64, g_rel = _completion64(gen, out, bd)
     return a0, M, c64, T64, g_rel
 
 
@@ -220,30 +232,20 @@ def _refine(gen, out: dict, bd: Boundary, W: Tensor, tol: float, max_iter: int, 
     Returns:
         ``(RefineResult, T)``: T (B,) float64 the (possibly changed) durations.
     """
-    a0, M, c64, T64, g_rel = _setup64(gen, out, bd)
-    W64 = W.to(torch.float64)
-    W64 = 0.5 * (W64 + W64.transpose(-1, -2))  # a float32 metric is symmetric only to float32 rounding
+    a0, a0_of, M, c64, T64, g_rel = _completion64(gen, out, bd)
+    W64 = metrics.regularize(W.to(torch.float64))  # a float32 metric is symmetric only to float32 rounding
     e0 = None
     if polish_iterations > 0:
         from se3gym.generator.polish import polish_energy
 
         e0 = pose_error(TwistPolynomial.from_normalized(a0 + c64 @ M, T64).end_pose(gen.cfg.n_steps), g_rel, W64)
-        a0_of_T = None
-        if free_T:
-            f64 = torch.float64
-            bd64 = Boundary(torch.eye(4, dtype=f64).expand_as(g_rel), g_rel,
-                            *(getattr(bd, k).to(f64) for k in ("xi0", "xiT", "dxi0", "dxiT")))
-            log_g64, zeros = out["log_g"].to(f64), torch.zeros_like(c64)
-
-            def a0_of_T(Tv: Tensor) -> Tensor:
-                return gen.coefficients(zeros, bd64, Tv, log_g64)
-
         pol = polish_energy(a0, M, c64, T64, g_rel, W64, gen.cfg.s, gen.cfg.n_steps, iterations=polish_iterations,
-                            a0_of_T=a0_of_T, alpha_t=alpha_t, T_bounds=(T_EPS, gen.cfg.limits.T_max))
+                            a0_of_T=a0_of if free_T else None, alpha_t=alpha_t,
+                            T_bounds=(T_EPS, gen.cfg.limits.T_max))
         c64 = pol.c
         if free_T:
             T64 = pol.T
-            a0 = a0_of_T(T64)
+            a0 = a0_of(T64)
     res = gauss_newton(a0, M, c64, T64, g_rel, W64, gen.cfg.n_steps, tol=tol, max_iter=max_iter, jacobian=jacobian)
     if e0 is not None:
         res.initial_error = e0  # the network's own pose error, before the polish moved it

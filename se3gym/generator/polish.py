@@ -20,7 +20,8 @@ second-order correction (a minimum-norm step back onto the pose constraint, agai
 effect). A step is kept where the merit ``J + rho |r|_W`` decreases (``rho`` above the multipliers' size, the exact-penalty rule);
 otherwise ``mu`` grows 10x for that problem. After the iterations
 :func:`se3gym.generator.refine.gauss_newton` (minimum-norm steps, so the energy barely moves)
-drives the pose error to the tolerance. Float64 throughout; T is not changed.
+drives the pose error to the tolerance. Float64 throughout; T is held unless ``a0_of_T`` makes it
+a variable (:func:`polish_energy`).
 """
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from se3gym.generator.refine import pose_jacobian
+from se3gym.generator.refine import jacobian_grid, pose_jacobian
 from se3gym.geometry.connection import LeviCivita
 from se3gym.trajectory import T_EPS, T_MAX, TwistPolynomial
 from se3gym.trajectory.jets import gauss_legendre
@@ -169,6 +170,7 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     gamma = christoffel(W)
     Winv = torch.linalg.inv(W)
     g_inv = torch.linalg.inv(g_target)
+    grid = jacobian_grid(M, n_steps)
     lo, hi = math.log(T_bounds[0]), math.log(T_bounds[1])
     h_t = 1e-5  # central-difference step in log T
 
@@ -187,7 +189,7 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
 
     c, T = c0.clone(), T.clone()
     _, J0, e0 = merit(c, T, torch.zeros(B, dtype=f64))
-    J = J0.clone()
+    J, e = J0.clone(), e0.clone()  # objective and pose error of the current iterate
     # the best iterate near the pose constraint (the exact-penalty weight is only estimated from the
     # multipliers, so an accepted step can trade pose error for energy): what is returned
     e_ok = torch.maximum(10.0 * e0, torch.full_like(e0, E_OK))
@@ -198,7 +200,7 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     for _ in range(iterations):
         a = base(T) + c @ M
         R0, JR = residual_jacobian(a, T, L, s, M, nodes, sw, gamma)  # (B, m), (B, m, nv)
-        r, Jp = pose_jacobian(a, T, g_inv, n_steps, M)  # (B, 6), (B, 6, nv)
+        r, Jp = pose_jacobian(a, T, g_inv, n_steps, M, grid=grid)  # (B, 6), (B, 6, nv)
         if free_T:  # log T column by central differences; the time term as one more residual
             Tp, Tm = T * math.exp(h_t), T * math.exp(-h_t)
             dR = (_residuals(base(Tp) + c @ M, Tp, L, s, nodes, sw)
@@ -221,7 +223,7 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
         # exact-penalty weight: above the multipliers' size in the W^-1 norm (dual to |r|_W)
         lam_w = (lam * (Winv @ lam.unsqueeze(-1)).squeeze(-1)).sum(-1).clamp_min(0).sqrt()
         rho = torch.maximum(rho, 2.0 * lam_w)
-        m_old, _, _ = merit(c, T, rho)
+        m_old = J + rho * e.sqrt()  # the merit at the current iterate, with the updated weight
         cand = c + step[:, :nv].reshape(c.shape)
         T_c = T
         if free_T:  # at most a 30 % change of T per step, inside the bounds
@@ -236,6 +238,7 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
         c = torch.where(ok[:, None, None], cand, c)
         T = torch.where(ok, T_c, T)
         J = torch.where(ok, J_new, J)
+        e = torch.where(ok, e_new, e)
         better = ok & (J_new < best_J) & (e_new <= e_ok)
         best_c = torch.where(better[:, None, None], cand, best_c)
         best_T = torch.where(better, T_c, best_T)

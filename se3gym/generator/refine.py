@@ -66,18 +66,23 @@ def _simpson(n: int, dtype: torch.dtype) -> Tensor:
     return w / n
 
 
+def jacobian_grid(M: Tensor, n_steps: int) -> tuple[Tensor, Tensor]:
+    """``(phi, wq)`` of :func:`pose_jacobian`: the (N+1, n_c) free basis functions on the
+    integrator's grid and the (N+1,) Simpson weights (constant for a refinement run)."""
+    u = torch.arange(n_steps + 1, dtype=M.dtype) / n_steps
+    return (u[:, None] ** torch.arange(M.shape[1], dtype=M.dtype)) @ M.T, _simpson(n_steps, M.dtype)
+
+
 def pose_jacobian(a: Tensor, T: Tensor, g_inv: Tensor, n_steps: int, M: Tensor,
-                  with_jacobian: bool = True) -> tuple[Tensor, Tensor | None]:
+                  with_jacobian: bool = True, grid: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor | None]:
     """Pose residual ``r = log(g_target^-1 g_hat_T)`` (b, 6) of normalised coefficients ``a``
     (b, 6, n+1) and, with ``with_jacobian``, its linearised Jacobian (b, 6, 6 n_c) in the head
-    output ``c`` (``a = a0 + c M``; module docstring). ``g_inv``: (b, 4, 4) inverse goals."""
+    output ``c`` (``a = a0 + c M``; module docstring). ``g_inv``: (b, 4, 4) inverse goals;
+    ``grid``: :func:`jacobian_grid` of ``M`` (computed here if None)."""
     poly = TwistPolynomial.from_normalized(a, T)
     if not with_jacobian:
         return se3.log(g_inv @ poly.end_pose(n_steps), check=False), None
-    n1 = M.shape[1]
-    u = torch.arange(n_steps + 1, dtype=M.dtype) / n_steps
-    phi = (u[:, None] ** torch.arange(n1, dtype=M.dtype)) @ M.T  # (N+1, n_c): basis functions at grid
-    wq = _simpson(n_steps, M.dtype)
+    phi, wq = jacobian_grid(M, n_steps) if grid is None else grid
     G = poly.poses(n_steps)  # (b, N+1, 4, 4)
     r = se3.log(g_inv @ G[:, -1], check=False)
     A = Ad(se3.inverse(G[:, -1:]) @ G)  # (b, N+1, 6, 6)
@@ -111,6 +116,7 @@ def gauss_newton(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor,
         raise ValueError(f"jacobian must be 'linearized' or 'autograd', got {jacobian!r}")
     g_inv = se3.inverse(g_target)
     Winv = torch.linalg.inv(W)
+    grid = jacobian_grid(M, n_steps)
 
     def plan(c: Tensor, idx: Tensor) -> TwistPolynomial:
         return TwistPolynomial.from_normalized(a0[idx] + c @ M, T[idx])
@@ -122,7 +128,7 @@ def gauss_newton(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor,
         return (r * (W[idx] @ r.unsqueeze(-1)).squeeze(-1)).sum(-1)
 
     def jac_linearized(c: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
-        return pose_jacobian(a0[idx] + c @ M, T[idx], g_inv[idx], n_steps, M)
+        return pose_jacobian(a0[idx] + c @ M, T[idx], g_inv[idx], n_steps, M, grid=grid)
 
     def jac_autograd(c: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
         with torch.enable_grad():
