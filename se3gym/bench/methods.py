@@ -335,7 +335,13 @@ def _merge(records: dict, methods: list[str], families: list[str], args: argpars
         for m, rec in old["samples"][fam].items():
             if m not in methods and m in METHODS:
                 records[fam][m] = rec
-    return old.get("commands") or [old["command"]]
+    kept = []  # an earlier command whose rows this run recomputes all is superseded
+    for c in old.get("commands") or [old["command"]]:
+        words = c.split()
+        rows = set(words[words.index("--methods") + 1].split(",")) if "--methods" in words[:-1] else None
+        if rows is None or not rows <= set(methods):
+            kept.append(c)
+    return kept
 
 
 def settings(args: argparse.Namespace) -> dict:
@@ -469,8 +475,8 @@ def run(args: argparse.Namespace) -> int:
           f"{args.n} problems per metric family (RR/RM/MM evenly), seed {args.seed}, "
           f"{args.n_steps} Magnus-4 steps and {args.n_points} collocation points for every method; fixed-T "
           f"baselines use the generator's T; baseline budget {args.max_iter} iterations (BVP-NN: {args.pinn_steps} "
-          f"training steps), reference optimizer {args.opt_max_iter} SLSQP iterations; solvers in {args.workers} "
-          f"process(es). Mean (std) per problem.\n",
+          f"training steps), reference optimizer {args.opt_max_iter} SLSQP iterations; solver processes as `--workers` "
+          f"in each command. Mean (std) per problem.\n",
           "## All families\n", head, "\n## Per family\n", per_family]
     if "ours" in methods and "opt-free" in methods:
         dmd, result["duration"] = duration_table(records, families)

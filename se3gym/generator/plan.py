@@ -36,7 +36,8 @@ from se3gym.solvers.report import BOUNDARY_SLACK
 from se3gym.generator.prior import inverse_softplus
 from se3gym.trajectory import T_EPS, Boundary, TwistPolynomial, duration, pose_error
 
-POLISH_ITERATIONS = 10  # constrained Gauss-Newton steps of refine="energy" | "optimal"
+POLISH_ITERATIONS = 60  # most constrained Gauss-Newton steps of refine="energy" | "optimal"
+POLISH_RTOL = 1e-4  # a problem's polish stops when a Gauss-Newton step gains less (relative merit)
 DEFAULT_ALPHA_T = 50.0  # time weight of refine="optimal" (the reference optimizer's default)
 
 # feature slices of `model.features` checked by `distribution_flags`
@@ -196,8 +197,9 @@ def _flatten(bd: Boundary, W: Tensor, batch: torch.Size) -> tuple[Boundary, Tens
 
 def _completion64(gen, out: dict, bd: Boundary):
     """Float64 ``(a0, a0_of, M, c, T, g_rel)`` of the head output: ``a = a0_of(T) + c @ M``
-    (completion is affine in ``c``; its boundary part depends on T), ``a0 = a0_of(T)`` at the
-    network's T, ``g_rel`` the re-orthonormalised goal relative to the start."""
+    (completion is affine in ``c``; its boundary part depends on T; ``a0_of(T, idx)`` for a subset
+    ``idx`` of the problems), ``a0 = a0_of(T)`` at the network's T, ``g_rel`` the
+    re-orthonormalised goal relative to the start."""
     f64 = torch.float64
     g_rel = se3.exp(se3.log(bd.relative().to(f64), check=False))  # re-orthonormalised in float64
     eye = torch.eye(4, dtype=f64).expand_as(g_rel)
@@ -206,15 +208,51 @@ def _completion64(gen, out: dict, bd: Boundary):
     c64 = out["c"].to(f64)
     zeros = torch.zeros_like(c64)
 
-    def a0_of(T: Tensor) -> Tensor:
-        return gen.coefficients(zeros, bd64, T, log_g64)
+    def a0_exact(T: Tensor, idx: Tensor | None = None) -> Tensor:
+        if idx is None:
+            return gen.coefficients(zeros, bd64, T, log_g64)
+        return gen.coefficients(zeros[idx], bd64[idx], T, log_g64[idx])
 
-    a0 = a0_of(T64)
+    a0_of = _laurent_in_T(a0_exact, T64, gen.cfg.s, gen.cfg.limits.T_max)
+    a0 = a0_exact(T64)
     n_c = c64.shape[-1]
     probe = torch.zeros(n_c, 6, n_c, dtype=f64)
     probe[:, 0, :] = torch.eye(n_c, dtype=f64)
     M = gen.coefficients(probe, bd64[:1], T64[:1].expand(n_c), log_g64[:1])[:, 0, :] - a0[:1, 0, :]
     return a0, a0_of, M, c64, T64, g_rel
+
+
+_FIT_T = (0.5, 0.7, 1.0, 1.4, 2.0, 2.8)  # durations [s] at which the Laurent form is fitted
+
+
+def _laurent_in_T(a0_exact, T: Tensor, s: int, T_max: float):
+    """A fast ``a0_of(T, idx)`` equal to ``a0_exact``: with the boundary data fixed the completed
+    coefficients at ``c = 0`` are a Laurent polynomial in T (the twist derivative data enter the
+    normalised coefficients as ``T^k xi^(k)``, the flat prior through ``log(g) / T``), fitted once
+    per problem at :data:`_FIT_T` (least squares) with powers ``T^-1 .. T^(s-1)`` (one more than the
+    form needs) and
+    checked at the network's T and at both ends of ``[T_EPS, T_max]``; where the check fails (a
+    model whose completion has another form) the exact map is returned instead. The fit agrees to
+    ~1e-11 relative; ``a0_of.exact`` is the exact map (for the final coefficients).
+    """
+    f64 = torch.float64
+    powers = torch.arange(-1, s, dtype=f64)
+    Tf = torch.tensor(_FIT_T, dtype=f64)
+    V = Tf[:, None] ** powers  # (n_fit, n_pow)
+    samples = torch.stack([a0_exact(torch.full_like(T, float(t))) for t in Tf], 0)  # (n_fit, B, 6, n+1)
+    A = torch.linalg.lstsq(V, samples.reshape(len(Tf), -1)).solution.reshape((len(powers),) + samples.shape[1:])
+
+    def a0_fit(Tv: Tensor, idx: Tensor | None = None) -> Tensor:
+        Ai = A if idx is None else A[:, idx]
+        return torch.einsum("pb,pbij->bij", Tv[None, :] ** powers[:, None], Ai)
+
+    for Tv in (T, torch.full_like(T, T_EPS), torch.full_like(T, T_max)):
+        exact = a0_exact(Tv)
+        scale = exact.abs().amax().clamp_min(1.0)
+        if not bool(((a0_fit(Tv) - exact).abs().amax() <= 1e-9 * scale)):
+            return a0_exact
+    a0_fit.exact = a0_exact
+    return a0_fit
 
 
 def _setup64(gen, out: dict, bd: Boundary) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
@@ -241,11 +279,11 @@ def _refine(gen, out: dict, bd: Boundary, W: Tensor, tol: float, max_iter: int, 
         e0 = pose_error(TwistPolynomial.from_normalized(a0 + c64 @ M, T64).end_pose(gen.cfg.n_steps), g_rel, W64)
         pol = polish_energy(a0, M, c64, T64, g_rel, W64, gen.cfg.s, gen.cfg.n_steps, iterations=polish_iterations,
                             a0_of_T=a0_of if free_T else None, alpha_t=alpha_t,
-                            T_bounds=(T_EPS, gen.cfg.limits.T_max))
+                            T_bounds=(T_EPS, gen.cfg.limits.T_max), rtol=POLISH_RTOL)
         c64 = pol.c
         if free_T:
             T64 = pol.T
-            a0 = a0_of(T64)
+            a0 = getattr(a0_of, "exact", a0_of)(T64)  # the boundary data exact again
     res = gauss_newton(a0, M, c64, T64, g_rel, W64, gen.cfg.n_steps, tol=tol, max_iter=max_iter, jacobian=jacobian)
     if e0 is not None:
         res.initial_error = e0  # the network's own pose error, before the polish moved it

@@ -37,6 +37,8 @@ from se3gym.trajectory import T_EPS, T_MAX, TwistPolynomial
 from se3gym.trajectory.jets import gauss_legendre
 
 
+MU_MIN, MU_MAX = 1e-12, 1e6  # range of the relative Levenberg-Marquardt damping
+MU_CONVERGED = 1e-4  # a step with at most this damping is a Gauss-Newton step (convergence test)
 E_OK = 1e-2  # pose error |r|_W^2 an iterate may have and still be returned (the pose refinement after
 # the polish converges from the network's own errors, which reach ~0.3)
 
@@ -135,7 +137,8 @@ def residual_jacobian(a: Tensor, T: Tensor, L: Tensor, s: int, M: Tensor, nodes:
 
 def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor, W: Tensor, s: int,
                   n_steps: int, *, iterations: int = 4, mu0: float = 1e-6, a0_of_T=None,
-                  alpha_t: float = 0.0, T_bounds: tuple[float, float] = (T_EPS, T_MAX)) -> PolishResult:
+                  alpha_t: float = 0.0, T_bounds: tuple[float, float] = (T_EPS, T_MAX),
+                  rtol: float = 0.0) -> PolishResult:
     """Batched constrained Gauss-Newton on ``J_s`` with the terminal pose held (module docstring).
 
     Args:
@@ -147,14 +150,18 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
         W: (B, 6, 6) metrics.
         s: order of the energy.
         n_steps: Magnus-4 steps of the pose constraint.
-        iterations: constrained Gauss-Newton iterations.
+        iterations: most constrained Gauss-Newton iterations per problem.
         mu0: initial relative damping.
-        a0_of_T: with the duration free, the map ``T (B,) -> a0 (B, 6, n+1)`` (the completed boundary
-            part depends on T); then ``log T`` is a variable too and the objective is
-            ``J_s + alpha_t T`` (``alpha_t T`` as the residual ``sqrt(alpha_t T)``; its T-derivatives
-            by central differences in ``log T``). None: T fixed.
+        a0_of_T: with the duration free, the map ``(T (b,), idx (b,) long) -> a0 (b, 6, n+1)`` of
+            the problems ``idx`` (the completed boundary part depends on T); then ``log T`` is a
+            variable too and the objective is ``J_s + alpha_t T`` (``alpha_t T`` as the residual
+            ``sqrt(alpha_t T)``; its T-derivatives by central differences in ``log T``). None: T fixed.
         alpha_t: time weight [energy units / s] (free T only).
         T_bounds: ``(T_min, T_max)`` [s] of a free T.
+        rtol: a problem stops once an undamped step (relative damping <= :data:`MU_CONVERGED`) near
+            the pose constraint lowers its merit by less than ``rtol`` relative, or once no step is
+            accepted at the largest damping; the others go on (only the active problems are
+            computed). 0: every problem runs ``iterations`` steps unless stuck.
 
     Returns:
         :class:`PolishResult` (the pose is *not* yet refined to tolerance: run ``gauss_newton``).
@@ -173,22 +180,23 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     grid = jacobian_grid(M, n_steps)
     lo, hi = math.log(T_bounds[0]), math.log(T_bounds[1])
     h_t = 1e-5  # central-difference step in log T
+    everyone = torch.arange(B)
 
-    def base(Tv: Tensor) -> Tensor:
-        return a0_of_T(Tv) if free_T else a0
+    def base(Tv: Tensor, idx: Tensor) -> Tensor:
+        return a0_of_T(Tv, idx) if free_T else a0[idx]
 
-    def pose_res(c: Tensor, Tv: Tensor) -> Tensor:
-        return pose_jacobian(base(Tv) + c @ M, Tv, g_inv, n_steps, M, with_jacobian=False)[0]
+    def pose_res(c: Tensor, Tv: Tensor, idx: Tensor) -> Tensor:
+        return pose_jacobian(base(Tv, idx) + c @ M, Tv, g_inv[idx], n_steps, M, with_jacobian=False)[0]
 
-    def merit(c: Tensor, Tv: Tensor, rho: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """(merit, objective, |r|_W^2)."""
-        J = _residuals(base(Tv) + c @ M, Tv, L, s, nodes, sw).square().sum(-1) + alpha_t * Tv * free_T
-        r = pose_res(c, Tv)
-        e = (r * (W @ r.unsqueeze(-1)).squeeze(-1)).sum(-1).clamp_min(0)
+    def merit(c: Tensor, Tv: Tensor, rho: Tensor, idx: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(merit, objective, |r|_W^2) of the problems ``idx``."""
+        J = _residuals(base(Tv, idx) + c @ M, Tv, L[idx], s, nodes, sw).square().sum(-1) + alpha_t * Tv * free_T
+        r = pose_res(c, Tv, idx)
+        e = (r * (W[idx] @ r.unsqueeze(-1)).squeeze(-1)).sum(-1).clamp_min(0)
         return J + rho * e.sqrt(), J, e
 
     c, T = c0.clone(), T.clone()
-    _, J0, e0 = merit(c, T, torch.zeros(B, dtype=f64))
+    _, J0, e0 = merit(c, T, torch.zeros(B, dtype=f64), everyone)
     J, e = J0.clone(), e0.clone()  # objective and pose error of the current iterate
     # the best iterate near the pose constraint (the exact-penalty weight is only estimated from the
     # multipliers, so an accepted step can trade pose error for energy): what is returned
@@ -197,52 +205,63 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     mu = torch.full((B,), mu0, dtype=f64)
     rho = torch.zeros(B, dtype=f64)
     iters = torch.zeros(B, dtype=torch.int64)
+    active = torch.ones(B, dtype=torch.bool)
     for _ in range(iterations):
-        a = base(T) + c @ M
-        R0, JR = residual_jacobian(a, T, L, s, M, nodes, sw, gamma)  # (B, m), (B, m, nv)
-        r, Jp = pose_jacobian(a, T, g_inv, n_steps, M, grid=grid)  # (B, 6), (B, 6, nv)
+        idx = active.nonzero().squeeze(-1)
+        b = idx.numel()
+        if b == 0:
+            break
+        ci, Ti, Wi, mui = c[idx], T[idx], W[idx], mu[idx]
+        a = base(Ti, idx) + ci @ M
+        R0, JR = residual_jacobian(a, Ti, L[idx], s, M, nodes, sw, gamma[idx])  # (b, m), (b, m, nv)
+        r, Jp = pose_jacobian(a, Ti, g_inv[idx], n_steps, M, grid=grid)  # (b, 6), (b, 6, nv)
         if free_T:  # log T column by central differences; the time term as one more residual
-            Tp, Tm = T * math.exp(h_t), T * math.exp(-h_t)
-            dR = (_residuals(base(Tp) + c @ M, Tp, L, s, nodes, sw)
-                  - _residuals(base(Tm) + c @ M, Tm, L, s, nodes, sw)) / (2 * h_t)
-            dr = (pose_res(c, Tp) - pose_res(c, Tm)) / (2 * h_t)
-            rt = (alpha_t * T).sqrt()
+            Tp, Tm = Ti * math.exp(h_t), Ti * math.exp(-h_t)
+            dR = (_residuals(base(Tp, idx) + ci @ M, Tp, L[idx], s, nodes, sw)
+                  - _residuals(base(Tm, idx) + ci @ M, Tm, L[idx], s, nodes, sw)) / (2 * h_t)
+            dr = (pose_res(ci, Tp, idx) - pose_res(ci, Tm, idx)) / (2 * h_t)
+            rt = (alpha_t * Ti).sqrt()
             JR = torch.cat((torch.cat((JR, dR[..., None]), -1),
-                            torch.cat((torch.zeros(B, 1, nv, dtype=f64), 0.5 * rt[:, None, None]), -1)), 1)
+                            torch.cat((torch.zeros(b, 1, nv, dtype=f64), 0.5 * rt[:, None, None]), -1)), 1)
             R0 = torch.cat((R0, rt[:, None]), -1)
             Jp = torch.cat((Jp, dr[..., None]), -1)
         H = JR.transpose(-1, -2) @ JR
         g = (JR.transpose(-1, -2) @ R0.unsqueeze(-1)).squeeze(-1)
         dH = torch.diagonal(H, dim1=-2, dim2=-1).clamp_min(1e-12 * H.diagonal(dim1=-2, dim2=-1).amax(-1, keepdim=True))
-        K = torch.zeros(B, nx + 6, nx + 6, dtype=f64)
-        K[:, :nx, :nx] = H + (mu[:, None] * dH).diag_embed()
+        K = torch.zeros(b, nx + 6, nx + 6, dtype=f64)
+        K[:, :nx, :nx] = H + (mui[:, None] * dH).diag_embed()
         K[:, :nx, nx:] = Jp.transpose(-1, -2)
         K[:, nx:, :nx] = Jp
         sol = torch.linalg.solve(K, torch.cat((-g, -r), -1).unsqueeze(-1)).squeeze(-1)
         step, lam = sol[:, :nx], sol[:, nx:]
         # exact-penalty weight: above the multipliers' size in the W^-1 norm (dual to |r|_W)
-        lam_w = (lam * (Winv @ lam.unsqueeze(-1)).squeeze(-1)).sum(-1).clamp_min(0).sqrt()
-        rho = torch.maximum(rho, 2.0 * lam_w)
-        m_old = J + rho * e.sqrt()  # the merit at the current iterate, with the updated weight
-        cand = c + step[:, :nv].reshape(c.shape)
-        T_c = T
+        lam_w = (lam * (Winv[idx] @ lam.unsqueeze(-1)).squeeze(-1)).sum(-1).clamp_min(0).sqrt()
+        rhoi = torch.maximum(rho[idx], 2.0 * lam_w)
+        m_old = J[idx] + rhoi * e[idx].sqrt()  # the merit at the current iterate, with the updated weight
+        cand = ci + step[:, :nv].reshape(ci.shape)
+        T_c = Ti
         if free_T:  # at most a 30 % change of T per step, inside the bounds
-            T_c = torch.exp((T.log() + step[:, nv].clamp(-0.3, 0.3)).clamp(lo, hi))
+            T_c = torch.exp((Ti.log() + step[:, nv].clamp(-0.3, 0.3)).clamp(lo, hi))
         # second-order correction (against the Maratos effect): a minimum-norm step in c back onto
         # the pose constraint with the current Jacobian, so the merit sees the curvature of r
         Jc = Jp[..., :nv]
-        soc = Jc.transpose(-1, -2) @ torch.linalg.solve(Jc @ Jc.transpose(-1, -2), pose_res(cand, T_c).unsqueeze(-1))
-        cand = cand - soc.squeeze(-1).reshape(c.shape)
-        m_new, J_new, e_new = merit(cand, T_c, rho)
+        soc = Jc.transpose(-1, -2) @ torch.linalg.solve(Jc @ Jc.transpose(-1, -2), pose_res(cand, T_c, idx).unsqueeze(-1))
+        cand = cand - soc.squeeze(-1).reshape(ci.shape)
+        m_new, J_new, e_new = merit(cand, T_c, rhoi, idx)
         ok = torch.isfinite(m_new) & (m_new < m_old)
-        c = torch.where(ok[:, None, None], cand, c)
-        T = torch.where(ok, T_c, T)
-        J = torch.where(ok, J_new, J)
-        e = torch.where(ok, e_new, e)
-        better = ok & (J_new < best_J) & (e_new <= e_ok)
-        best_c = torch.where(better[:, None, None], cand, best_c)
-        best_T = torch.where(better, T_c, best_T)
-        best_J = torch.where(better, J_new, best_J)
-        mu = torch.where(ok, mu * 0.1, mu * 10.0).clamp(1e-12, 1e6)
-        iters += ok.long()
+        c[idx] = torch.where(ok[:, None, None], cand, ci)
+        T[idx] = torch.where(ok, T_c, Ti)
+        J[idx] = torch.where(ok, J_new, J[idx])
+        e[idx] = torch.where(ok, e_new, e[idx])
+        rho[idx] = rhoi
+        better = ok & (J_new < best_J[idx]) & (e_new <= e_ok[idx])
+        best_c[idx] = torch.where(better[:, None, None], cand, best_c[idx])
+        best_T[idx] = torch.where(better, T_c, best_T[idx])
+        best_J[idx] = torch.where(better, J_new, best_J[idx])
+        mu[idx] = torch.where(ok, mui * 0.1, mui * 10.0).clamp(MU_MIN, MU_MAX)
+        iters[idx] += ok.long()
+        if rtol > 0:
+            small = ok & (mui <= MU_CONVERGED) & (e_new <= e_ok[idx]) & (m_old - m_new <= rtol * m_new.abs())
+            stuck = ~ok & (mui >= MU_MAX)
+            active[idx] = ~(small | stuck)
     return PolishResult(c=best_c, energy=best_J, initial_energy=J0, iterations=iters, T=best_T)

@@ -127,6 +127,19 @@ def evaluate_many(kinds: tuple[str, ...], t: Tensor,
     return torch.where(t.unsqueeze(-1) < t_s, series, closed)
 
 
+def horner(kind: str, t: Tensor) -> Tensor:
+    """Coefficient ``kind`` at ``t >= 0`` (...) -> (...), one plane at a time: the series by Horner's
+    rule below ``SWITCH``'s point, the closed form above (at the switch point where the series is
+    selected: finite values, zero gradients). Equal to :func:`evaluate` to rounding; no stacking,
+    so it suits hot loops over contiguous component planes (:func:`se3gym.geometry.se3._exp`)."""
+    t_s, n = SWITCH[kind][t.dtype]
+    c = TAYLOR[kind][:n]
+    s = torch.full_like(t, c[-1])
+    for a in reversed(c[:-1]):
+        s = s * t + a
+    return torch.where(t < t_s, s, _closed(kind, torch.clamp(t, min=t_s)))
+
+
 def series(kind: str, t: Tensor, n: int | None = None) -> Tensor:
     """Truncated Taylor series of ``kind`` alone (``n`` terms, default from ``SWITCH``), (...) -> (...)."""
     n = SWITCH[kind][t.dtype][1] if n is None else n

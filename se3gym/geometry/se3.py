@@ -33,14 +33,23 @@ def _assemble(R: Tensor, d: Tensor) -> Tensor:
 
 
 def _exp(xi: Tensor) -> Tensor:
-    w, v = xi[..., :3], xi[..., 3:]
-    t = (w * w).sum(-1)
-    ABC = _series.evaluate_many(("sinc", "cosc", "sinc3"), t)
-    A, B, C = ABC[..., 0, None], ABC[..., 1, None], ABC[..., 2, None]
-    R = so3._quadratic(w, t, ABC[..., 0], ABC[..., 1])
-    wv = _cross(w, v)
-    d = v + B * wv + C * _cross(w, wv)  # V(w) v
-    return _assemble(R, d)
+    # component planes (contiguous copies): elementwise work on them is several times faster than
+    # on (..., 3) vectors with stacks, crosses and small matmuls (the integrators' hot path)
+    wx, wy, wz, vx, vy, vz = xi.movedim(-1, 0).contiguous().unbind(0)
+    t = wx * wx + wy * wy + wz * wz
+    A, B, C = (_series.horner(k, t) for k in ("sinc", "cosc", "sinc3"))
+    Ax, Ay, Az = A * wx, A * wy, A * wz
+    Bx, By, Bz = B * wx, B * wy, B * wz
+    bxy, bxz, byz = Bx * wy, Bx * wz, By * wz
+    cx, cy, cz = wy * vz - wz * vy, wz * vx - wx * vz, wx * vy - wy * vx  # w x v
+    ccx, ccy, ccz = wy * cz - wz * cy, wz * cx - wx * cz, wx * cy - wy * cx  # w x (w x v)
+    zero = torch.zeros_like(t)
+    # R = I + A hat(w) + B hat(w)^2,  d = V(w) v = v + B w x v + C w x (w x v)
+    rows = (1 - By * wy - Bz * wz, bxy - Az, bxz + Ay, vx + B * cx + C * ccx,
+            bxy + Az, 1 - Bx * wx - Bz * wz, byz - Ax, vy + B * cy + C * ccy,
+            bxz - Ay, byz + Ax, 1 - Bx * wx - By * wy, vz + B * cz + C * ccz,
+            zero, zero, zero, zero + 1)
+    return torch.stack(rows, 0).movedim(0, -1).unflatten(-1, (4, 4))
 
 
 def exp(xi: Tensor) -> Tensor:

@@ -75,7 +75,7 @@ def poses(poly, n_steps: int, method: str = "magnus4", g0: Tensor | None = None)
         (..., n_steps+1, 4, 4); the first entry is ``g0``.
     """
     g0 = _start(poly, g0)
-    steps = se3.exp(increments(poly, n_steps, method))  # (..., N, 4, 4)
+    steps = se3.exp(increments(poly, n_steps, method)).contiguous()  # (..., N, 4, 4); contiguous: faster bmm
     eye = torch.eye(4, dtype=poly.dtype, device=poly.device).expand(steps.shape[:-3] + (4, 4))
     out = [eye if g0 is None else g0.expand(steps.shape[:-3] + (4, 4))]
     for k in range(n_steps):
@@ -86,7 +86,7 @@ def poses(poly, n_steps: int, method: str = "magnus4", g0: Tensor | None = None)
 def product(steps: Tensor) -> Tensor:
     """Ordered product ``steps[..., 0] @ steps[..., 1] @ ...`` of (..., N, 4, 4) as a pairwise tree."""
     check_tensor(steps, "steps", (4, 4), finite=False)
-    x = steps
+    x = steps.contiguous()
     while x.shape[-3] > 1:
         if x.shape[-3] % 2:
             head = x[..., :-1, :, :]

@@ -168,6 +168,12 @@ def test_merge_adds_rows_to_an_earlier_result(result, tmp_path):
         for e_pol, e_ref in zip(new["samples"][fam]["polish"]["energy"], res["samples"][fam]["refine"]["energy"]):
             assert e_pol <= e_ref * (1 + 1e-6)
     assert "Ours + energy refinement / optimal" in (out / "methods.md").read_text()
+    # merging the same rows again supersedes the earlier merge: its command is not listed twice
+    assert main(base + ["--n", str(N), "--methods", "polish"]) == 0
+    assert len(json.loads((out / "methods.json").read_text())["commands"]) == 3
+    assert main(base + ["--n", str(N)]) == 0
+    new = json.loads((out / "methods.json").read_text())
+    assert new["commands"][0] == res["command"] and len(new["commands"]) == 2
     assert main(base + ["--n", str(N + 1)]) == 2  # other problems: refused, nothing written
     assert json.loads((out / "methods.json").read_text()) == new
 

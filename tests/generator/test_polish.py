@@ -124,3 +124,84 @@ def test_optimal_refinement_moves_T_and_lowers_the_objective(model):
     prop = model.propose(bd, ps.W, refine="optimal", warn=False, alpha_t=50.0)
     torch.testing.assert_close(prop.plan().normalized, best.normalized, rtol=1e-9, atol=1e-9)
     torch.testing.assert_close(prop.T, best.T, rtol=1e-12, atol=0)
+
+
+def test_the_fitted_duration_form_is_the_completion(model):
+    """The polish evaluates ``a0(T)`` through a Laurent form fitted once; it must equal the completion
+    at any T in [T_EPS, T_max], for a subset of the problems too, and fall back where it does not fit."""
+    from se3gym.generator.plan import _completion64, _laurent_in_T
+    from se3gym.trajectory import T_EPS
+
+    ps = problems("WCB", "MM", 5, seed=3)
+    bd = ps.boundary()
+    with torch.no_grad():
+        out = model.raw(bd, ps.W)
+    a0, a0_of, M, c, T, g = _completion64(model, out, bd)
+    assert a0_of.__name__ == "a0_fit"
+    bd64 = bd
+    for Tv in (torch.full((5,), T_EPS, dtype=F64), torch.linspace(0.05, 9.5, 5, dtype=F64)):
+        exact = model.coefficients(torch.zeros_like(c), _rel64(bd64), Tv, out["log_g"].to(F64))
+        assert float((a0_of(Tv) - exact).abs().max()) <= 1e-11 * max(1.0, float(exact.abs().max()))
+    idx = torch.tensor([3, 1])
+    torch.testing.assert_close(a0_of(T[idx], idx), a0[idx], rtol=1e-10, atol=1e-10)
+
+    def not_laurent(Tv, idx=None):
+        return torch.exp(Tv)[:, None, None] * torch.ones(Tv.shape[0], 6, 13, dtype=F64)
+
+    assert _laurent_in_T(not_laurent, T, 3, 10.0) is not_laurent
+
+
+def _rel64(bd):
+    from se3gym.geometry import se3
+    from se3gym.trajectory import Boundary
+
+    g = se3.exp(se3.log(bd.relative().to(F64), check=False))
+    return Boundary(torch.eye(4, dtype=F64).expand_as(g), g, *(getattr(bd, k).to(F64) for k in ("xi0", "xiT", "dxi0", "dxiT")))
+
+
+def test_problems_that_stop_leave_the_batch_untouched(model):
+    """Problems that stop early leave the batch (only the active ones are computed): the result
+    follows a permutation of the batch, and a stopped problem does not change with more budget.
+    (Batches of different sizes round differently, and the polish amplifies rounding along the
+    energy's flat directions, so batch-vs-alone is no exact test.)"""
+    from se3gym.generator.data import ProblemSet
+
+    ps = ProblemSet.cat([problems("W0", "RR", 2, seed=11), problems("WB", "MM", 2, seed=11)])
+    bd, a0, M, c, T, g = _setup(model, ps)
+    kw = dict(rtol=1e-4)
+    batched = polish_energy(a0, M, c, T, g, ps.W, 3, 64, iterations=40, **kw)
+    its = batched.iterations
+    assert int(its.min()) < int(its.max()) < 40  # they stop at different iterations, before the budget
+    more = polish_energy(a0, M, c, T, g, ps.W, 3, 64, iterations=80, **kw)
+    torch.testing.assert_close(more.c, batched.c, rtol=0, atol=0)
+    p = torch.tensor([2, 0, 3, 1])
+    perm = polish_energy(a0[p], M, c[p], T[p], g[p], ps.W[p], 3, 64, iterations=40, **kw)
+    torch.testing.assert_close(perm.energy, batched.energy[p], rtol=1e-6, atol=0)
+    assert perm.iterations.tolist() == its[p].tolist()
+
+
+def test_the_polish_stops_once_converged_and_loses_little(model):
+    ps = problems("WH", "RM", 3, seed=12)
+    bd, a0, M, c, T, g = _setup(model, ps)
+    full = polish_energy(a0, M, c, T, g, ps.W, 3, 64, iterations=80, rtol=0.0)
+    early = polish_energy(a0, M, c, T, g, ps.W, 3, 64, iterations=80, rtol=1e-4)
+    assert int(early.iterations.max()) < int(full.iterations.min())
+    assert bool((early.energy <= full.energy * (1 + 5e-3)).all())
+    assert bool((early.energy < early.initial_energy).all())
+
+
+def test_optimal_refinement_of_the_shipped_model_reaches_the_optimizer():
+    """The benchmark problem where 10 polish iterations stopped at 96x the free-T optimizer's
+    objective (WB no. 12 of docs/results/methods.json before the iteration budget and the stopping
+    rule): the default refinement must now come within 1.2x of it."""
+    from se3gym.bench.methods import benchmark_problems
+    from se3gym.generator import Generator
+
+    gen = Generator.pretrained()
+    ps = benchmark_problems("WB", 30, 0)
+    bd, W = ps.boundary()[12:13], ps.W[12:13]
+    poly = gen.plan(bd, W, refine="optimal", warn=False)
+    ours = float(poly.energy(W, 3)[0] + 50.0 * poly.T[0])
+    ref, rep = optimize(bd[0], W[0], 3, None, gen.cfg.limits, degree=12, max_iter=1000)
+    assert rep.success
+    assert ours <= 1.2 * (rep.energy + 50.0 * float(ref.T))

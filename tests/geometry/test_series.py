@@ -38,3 +38,18 @@ def test_taylor_coefficients_exact():
     assert tab["q3"][:3] == pytest.approx((1 / 120, -1 / 2520, 1 / 120960))
     assert tab["jinv"][:3] == pytest.approx((1 / 12, 1 / 720, 1 / 30240))
     assert tab["log_scale"][:3] == pytest.approx((1, 1 / 6, 3 / 40))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("kind", ["sinc", "cosc", "sinc3", "cosc4", "q3", "jinv"])
+def test_horner_equals_evaluate(kind, dtype):
+    """The one-plane Horner form (se3.exp's hot path) agrees with the batched evaluation, on both
+    sides of the switch point, with finite gradients at zero."""
+    t = torch.cat((torch.zeros(1), torch.logspace(-12, 0.9, 400))).to(dtype)
+    ref = _series.evaluate(kind, t)
+    got = _series.horner(kind, t)
+    eps = torch.finfo(dtype).eps
+    assert float(((got - ref).abs() / ref.abs().clamp_min(1e-30)).max()) <= 8 * eps
+    x = t.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(_series.horner(kind, x).sum(), x)
+    assert bool(torch.isfinite(g).all())
