@@ -195,11 +195,12 @@ def _flatten(bd: Boundary, W: Tensor, batch: torch.Size) -> tuple[Boundary, Tens
     return Boundary(**fields), W.expand(batch + (6, 6)).reshape(B, 6, 6)
 
 
-def _completion64(gen, out: dict, bd: Boundary):
+def _completion64(gen, out: dict, bd: Boundary, fit_T: bool = False):
     """Float64 ``(a0, a0_of, M, c, T, g_rel)`` of the head output: ``a = a0_of(T) + c @ M``
     (completion is affine in ``c``; its boundary part depends on T; ``a0_of(T, idx)`` for a subset
     ``idx`` of the problems), ``a0 = a0_of(T)`` at the network's T, ``g_rel`` the
-    re-orthonormalised goal relative to the start."""
+    re-orthonormalised goal relative to the start. ``fit_T``: ``a0_of`` as the fitted Laurent form
+    (:func:`_laurent_in_T`, for many evaluations at other T), else the exact completion."""
     f64 = torch.float64
     g_rel = se3.exp(se3.log(bd.relative().to(f64), check=False))  # re-orthonormalised in float64
     eye = torch.eye(4, dtype=f64).expand_as(g_rel)
@@ -213,7 +214,7 @@ def _completion64(gen, out: dict, bd: Boundary):
             return gen.coefficients(zeros, bd64, T, log_g64)
         return gen.coefficients(zeros[idx], bd64[idx], T, log_g64[idx])
 
-    a0_of = _laurent_in_T(a0_exact, T64, gen.cfg.s, gen.cfg.limits.T_max)
+    a0_of = _laurent_in_T(a0_exact, T64, gen.cfg.s, gen.cfg.limits.T_max) if fit_T else a0_exact
     a0 = a0_exact(T64)
     n_c = c64.shape[-1]
     probe = torch.zeros(n_c, 6, n_c, dtype=f64)
@@ -270,7 +271,7 @@ def _refine(gen, out: dict, bd: Boundary, W: Tensor, tol: float, max_iter: int, 
     Returns:
         ``(RefineResult, T)``: T (B,) float64 the (possibly changed) durations.
     """
-    a0, a0_of, M, c64, T64, g_rel = _completion64(gen, out, bd)
+    a0, a0_of, M, c64, T64, g_rel = _completion64(gen, out, bd, fit_T=free_T and polish_iterations > 0)
     W64 = metrics.regularize(W.to(torch.float64))  # a float32 metric is symmetric only to float32 rounding
     e0 = None
     if polish_iterations > 0:

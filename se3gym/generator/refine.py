@@ -33,7 +33,7 @@ from torch import Tensor
 from torch.func import jacrev
 
 from se3gym.geometry import se3
-from se3gym.geometry.lie import Ad
+from se3gym.geometry.lie import Ad, _skew
 from se3gym.trajectory import TwistPolynomial
 
 
@@ -85,10 +85,22 @@ def pose_jacobian(a: Tensor, T: Tensor, g_inv: Tensor, n_steps: int, M: Tensor,
     phi, wq = jacobian_grid(M, n_steps) if grid is None else grid
     G = poly.poses(n_steps)  # (b, N+1, 4, 4)
     r = se3.log(g_inv @ G[:, -1], check=False)
-    A = Ad(se3.inverse(G[:, -1:]) @ G)  # (b, N+1, 6, 6)
-    J_eta = torch.einsum("q,bqik,qj->bikj", wq, A, phi) * T[:, None, None, None]  # (b, 6, 6, n_c)
+    # Ad(G_T^-1 G_q) = Ad(G_T^-1) Ad(G_q) and Ad(g) = [[R, 0], [hat(d) R, R]]: the quadrature
+    # sum_q w_q phi_q Ad(G_q) needs only the weighted sums of R_q and hat(d_q) R_q (no 6x6 blocks)
+    b = a.shape[0]
+    R, d = G[..., :3, :3], G[..., :3, 3]
+    D = torch.linalg.cross(d.unsqueeze(-2).expand_as(R), R.transpose(-1, -2), dim=-1).transpose(-1, -2)  # hat(d) R
+    wphi = wq[:, None] * phi  # (N+1, n_c)
+    SR = (R.reshape(b, -1, 9).transpose(1, 2) @ wphi).reshape(b, 3, 3, -1)  # (b, 3, 3, n_c)
+    SD = (D.reshape(b, -1, 9).transpose(1, 2) @ wphi).reshape(b, 3, 3, -1)
+    h = se3.inverse(G[:, -1])  # Ad(h) = [[Rh, 0], [hat(dh) Rh, Rh]]
+    Rh, Dh = h[:, :3, :3], _skew(h[:, :3, 3]) @ h[:, :3, :3]
+    top = torch.einsum("bij,bjkl->bikl", Rh, SR)
+    low_left = torch.einsum("bij,bjkl->bikl", Dh, SR) + torch.einsum("bij,bjkl->bikl", Rh, SD)
+    J_eta = torch.cat((torch.cat((top, torch.zeros_like(top)), 2), torch.cat((low_left, top), 2)), 1)
+    J_eta = J_eta * T[:, None, None, None]  # (b, 6, 6, n_c)
     Jr_inv = torch.linalg.inv(se3.left_jacobian(-r))
-    return r, torch.einsum("bij,bjkl->bikl", Jr_inv, J_eta).reshape(a.shape[0], 6, -1)
+    return r, torch.einsum("bij,bjkl->bikl", Jr_inv, J_eta).reshape(b, 6, -1)
 
 
 def gauss_newton(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor, W: Tensor, n_steps: int, *,

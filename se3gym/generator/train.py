@@ -61,6 +61,10 @@ class TrainConfig:
         stop_after: stop (with a snapshot) after this many steps of this invocation (0: never).
         progress: show a tqdm bar.
         dtype: ``"float32"`` (or ``"float64"``).
+        init: a generator checkpoint to start from ("" for a fresh network): its weights, input
+            standardization and training range, and its final augmented-Lagrangian multipliers
+            (``meta["metrics"]["lambda_*"]``) — continued training of a pretrained model on a new
+            schedule. Its config must equal ``[generator]``.
     """
 
     steps: int = 2000
@@ -83,6 +87,7 @@ class TrainConfig:
     stop_after: int = 0
     progress: bool = True
     dtype: str = "float32"
+    init: str = ""
 
     def __post_init__(self) -> None:
         cur = tuple(tuple(c) for c in self.curriculum)
@@ -209,6 +214,20 @@ def evaluate(gen: Generator, ps: ProblemSet, n_steps: int = 64) -> dict[str, flo
             "val_T": float(plan.T.mean()), "val_finite": float(finite.double().mean())}
 
 
+def _config_diff(a: dict, b: dict, prefix: str = "") -> str:
+    """The keys where two nested config dicts differ, as ``key: a != b`` (first few)."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        x, y = a.get(k), b.get(k)
+        if isinstance(x, dict) and isinstance(y, dict):
+            sub = _config_diff(x, y, f"{prefix}{k}.")
+            if sub:
+                out.append(sub)
+        elif x != y:
+            out.append(f"{prefix}{k}: {x!r} != {y!r}")
+    return "; ".join(out[:6])
+
+
 def _dist() -> tuple[int, int]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1 and not dist.is_initialized():
@@ -227,11 +246,22 @@ def train(run: RunConfig, resume: bool = True, log=print) -> tuple[dict, Generat
     torch.manual_seed(_seed(tc.seed, "init"))
     gen = Generator(run.generator).to(dtype)
     cells_all = [(f, p) for f in FAMILIES for p in PHASES]
-    stats = draw(cells_all, tc.stats_problems, run.data, _seed(tc.seed, "stats"), dtype)
-    gen.set_input_stats(features(stats.boundary(), stats.W, run.generator.embed_delta))
+    start_lambda = None
+    if tc.init:
+        start = ckpt.read(tc.init)
+        init_gen = ckpt.build(start, tc.init)
+        if init_gen.cfg != run.generator:
+            raise ValueError(f"train.init {tc.init} was made with another [generator] config: "
+                             f"{_config_diff(init_gen.cfg.to_dict(), run.generator.to_dict())}")
+        gen.load_state_dict({k: v.to(dtype) for k, v in init_gen.state_dict().items()})
+        found = {k: start["meta"].get("metrics", {}).get(f"lambda_{k}") for k in lc.lambda0}
+        start_lambda = {k: float(v) for k, v in found.items() if v is not None}
+    else:
+        stats = draw(cells_all, tc.stats_problems, run.data, _seed(tc.seed, "stats"), dtype)
+        gen.set_input_stats(features(stats.boundary(), stats.W, run.generator.embed_delta))
     val = draw(cells_all, tc.eval_per_cell * len(cells_all), run.data, _seed(tc.seed, "val"), dtype)
     opt = torch.optim.AdamW(gen.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-    mult = Multipliers(lc)
+    mult = Multipliers(lc, start_lambda)
     step0, elapsed0, metrics = 0, 0.0, {}
     if resume and last.exists():
         obj = ckpt.read(last)

@@ -75,12 +75,20 @@ def poses(poly, n_steps: int, method: str = "magnus4", g0: Tensor | None = None)
         (..., n_steps+1, 4, 4); the first entry is ``g0``.
     """
     g0 = _start(poly, g0)
-    steps = se3.exp(increments(poly, n_steps, method)).contiguous()  # (..., N, 4, 4); contiguous: faster bmm
-    eye = torch.eye(4, dtype=poly.dtype, device=poly.device).expand(steps.shape[:-3] + (4, 4))
-    out = [eye if g0 is None else g0.expand(steps.shape[:-3] + (4, 4))]
-    for k in range(n_steps):
-        out.append(out[-1] @ steps[..., k, :, :])
-    return torch.stack(out, -3)
+    # steps first, (N, ..., 4, 4) contiguous, so each step's batch is one contiguous block
+    steps = se3.exp(increments(poly, n_steps, method).movedim(-2, 0)).contiguous()
+    batch = steps.shape[1:-2]
+    start = (torch.eye(4, dtype=poly.dtype, device=poly.device) if g0 is None else g0).expand(batch + (4, 4))
+    if torch.is_grad_enabled() and (steps.requires_grad or start.requires_grad):
+        out = [start]
+        for k in range(n_steps):
+            out.append(out[-1] @ steps[k])
+        return torch.stack(out, -3)
+    out = torch.empty((n_steps + 1,) + batch + (4, 4), dtype=steps.dtype, device=steps.device)
+    out[0] = start
+    for k in range(n_steps):  # in place: no list of N + 1 tensors to stack
+        torch.matmul(out[k], steps[k], out=out[k + 1])
+    return out.movedim(0, -3)
 
 
 def product(steps: Tensor) -> Tensor:

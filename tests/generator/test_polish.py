@@ -136,7 +136,7 @@ def test_the_fitted_duration_form_is_the_completion(model):
     bd = ps.boundary()
     with torch.no_grad():
         out = model.raw(bd, ps.W)
-    a0, a0_of, M, c, T, g = _completion64(model, out, bd)
+    a0, a0_of, M, c, T, g = _completion64(model, out, bd, fit_T=True)
     assert a0_of.__name__ == "a0_fit"
     bd64 = bd
     for Tv in (torch.full((5,), T_EPS, dtype=F64), torch.linspace(0.05, 9.5, 5, dtype=F64)):

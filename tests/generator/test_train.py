@@ -73,3 +73,24 @@ def test_pretrain_config_is_the_paper_architecture():
     assert (net.width, net.depth, run.train.batch, run.generator.degree) == (384, 4, 512, 12)
     assert 50 <= run.loss.el_points <= 100
     assert run.train.curriculum[0][:2] == (1, 1) and run.train.curriculum[-1][:2] == (5, 3)
+
+
+def test_training_can_start_from_a_checkpoint(tmp_path):
+    """train.init continues a pretrained model: its weights and input statistics are the start (at
+    lr = 0 the export equals it), its final multipliers seed the augmented Lagrangian, and a
+    checkpoint of another architecture is refused by name."""
+    first = tmp_path / "first.pt"
+    train(_tiny(tmp_path / "a", export=str(first)), resume=False, log=lambda m: None)
+    start = Generator.load(first)
+    cont = tmp_path / "cont.pt"
+    metrics, _ = train(_tiny(tmp_path / "b", init=str(first), export=str(cont), lr=0.0, lr_min=0.0, steps=2),
+                       resume=False, log=lambda m: None)
+    torch.testing.assert_close(_params(Generator.load(cont)), _params(start), rtol=0, atol=0)
+    torch.testing.assert_close(Generator.load(cont).net.input_scale, start.net.input_scale, rtol=0, atol=0)
+    lam0 = start.meta["metrics"]["lambda_pose"]
+    assert metrics["lambda_pose"] >= lam0 > RunConfig.from_toml(ASSETS / "configs" / "tiny.toml").loss.lambda0["pose"]
+    other = _tiny(tmp_path / "c", init=str(first))
+    net = dataclasses.replace(other.generator.network, width=other.generator.network.width + 8)
+    other = dataclasses.replace(other, generator=dataclasses.replace(other.generator, network=net))
+    with pytest.raises(ValueError, match="width"):
+        train(other, resume=False, log=lambda m: None)
