@@ -28,7 +28,7 @@ from torch import Tensor, nn
 
 from se3gym.geometry import metrics, se3
 from se3gym.generator.network import N_FEATURES, NetworkConfig, TrajectoryNet
-from se3gym.generator.prior import flat_free, inverse_softplus
+from se3gym.generator.prior import flat_free, flat_free_and_part, homogeneous, inverse_softplus
 from se3gym.solvers.report import Limits
 from se3gym.trajectory import T_EPS, Boundary, TwistPolynomial, complete_coefficients, duration, n_free
 
@@ -194,6 +194,10 @@ class Generator(nn.Module):
     def coefficients(self, c: Tensor, boundary: Boundary, T: Tensor, log_g: Tensor) -> Tensor:
         """All normalised coefficients (..., 6, n+1) from head output ``c`` (prior added here)."""
         s, n, variant = self.cfg.s, self.cfg.degree, self.cfg.variant
+        if self.cfg.prior and variant == "hard":
+            # completion is affine in c_f: reuse the prior's boundary part instead of completing again
+            base, a_part = flat_free_and_part(boundary, T, s, n, log_g)
+            return a_part + (base + c) @ homogeneous(n, s, c).T
         if self.cfg.prior:
             base = flat_free(boundary, T, s, n, log_g)
         else:

@@ -204,7 +204,7 @@ def _completion64(gen, out: dict, bd: Boundary, fit_T: bool = False):
     f64 = torch.float64
     g_rel = se3.exp(se3.log(bd.relative().to(f64), check=False))  # re-orthonormalised in float64
     eye = torch.eye(4, dtype=f64).expand_as(g_rel)
-    bd64 = Boundary(eye, g_rel, *(getattr(bd, k).to(f64) for k in ("xi0", "xiT", "dxi0", "dxiT")))
+    bd64 = Boundary._trusted(eye, g_rel, *(getattr(bd, k).to(f64) for k in ("xi0", "xiT", "dxi0", "dxiT")))
     T64, log_g64 = out["T"].to(f64), out["log_g"].to(f64)
     c64 = out["c"].to(f64)
     zeros = torch.zeros_like(c64)
@@ -394,6 +394,6 @@ def _propose(gen, boundary: Boundary, W: Tensor, refine, tol: float, max_iter: i
                         time_ms=1e3 * (time.perf_counter() - t0))
     fields = [getattr(bd_f, k).reshape(batch + getattr(bd_f, k).shape[1:]) for k in ("xi0", "xiT", "dxi0", "dxiT")]
     eye = torch.eye(4, dtype=bd_f.dtype, device=W.device).expand(batch + (4, 4))
-    rel = Boundary(eye, bd_f.relative().reshape(batch + (4, 4)), *fields)
+    rel = Boundary._trusted(eye, bd_f.relative().reshape(batch + (4, 4)), *fields)  # bd_f was checked
     return Proposal(gen=gen, c=c.reshape(batch + c.shape[1:]), tau=out["tau"].reshape(batch), boundary=rel,
                     log_g=out["log_g"].reshape(batch + (6,)), info=info)

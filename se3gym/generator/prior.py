@@ -94,6 +94,13 @@ def flat_free(boundary: Boundary, T: Tensor, s: int, degree: int, log_g: Tensor 
         s: order; degree: polynomial degree.
         log_g: optional precomputed (..., 6) ``log(g0^-1 gT)``.
     """
+    return flat_free_and_part(boundary, T, s, degree, log_g)[0]
+
+
+def flat_free_and_part(boundary: Boundary, T: Tensor, s: int, degree: int,
+                       log_g: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """:func:`flat_free` and the completed boundary part ``a_part`` (..., 6, n+1) it is built on
+    (the coefficients at ``c_f = 0``): any completion is ``a_part + c_f @ homogeneous(degree, s).T``."""
     L1, h = flat_maps(degree, s)
     L1 = torch.as_tensor(L1, dtype=T.dtype, device=T.device)
     h = torch.as_tensor(h, dtype=T.dtype, device=T.device)
@@ -102,7 +109,18 @@ def flat_free(boundary: Boundary, T: Tensor, s: int, degree: int, log_g: Tensor 
     a_part = complete_coefficients(zeros, boundary, T, s)  # (..., 6, n+1)
     if log_g is None:
         log_g = se3.log(boundary.relative(), check=False)
-    return a_part @ L1 + (log_g / T[..., None])[..., None] * h
+    return a_part @ L1 + (log_g / T[..., None])[..., None] * h, a_part
+
+
+def homogeneous(degree: int, s: int, like: Tensor) -> Tensor:
+    """(n+1, n_f) homogeneous completion map (integer entries) in ``like``'s dtype and device."""
+    key = (degree, s, like.dtype, like.device)
+    if key not in _HOMOGENEOUS:
+        _HOMOGENEOUS[key] = torch.as_tensor(_homogeneous(degree, s), dtype=like.dtype, device=like.device)
+    return _HOMOGENEOUS[key]
+
+
+_HOMOGENEOUS: dict = {}
 
 
 def inverse_softplus(y: Tensor) -> Tensor:

@@ -55,6 +55,15 @@ class Boundary:
             shapes = {f.name: tuple(getattr(self, f.name).shape) for f in fields(self)}
             raise ValueError(f"boundary fields do not broadcast to one batch shape: {shapes}") from None
 
+    @classmethod
+    def _trusted(cls, g0: Tensor, gT: Tensor, xi0: Tensor, xiT: Tensor, dxi0: Tensor, dxiT: Tensor) -> "Boundary":
+        """A Boundary of fields already validated (e.g. derived from a checked one), without the
+        checks of ``__post_init__`` (they cost more than a small plan)."""
+        b = object.__new__(cls)
+        for name, v in zip(("g0", "gT") + _TWISTS, (g0, gT, xi0, xiT, dxi0, dxiT)):
+            object.__setattr__(b, name, v)
+        return b
+
     @property
     def shape(self) -> torch.Size:
         """Broadcast batch shape of all fields."""

@@ -73,3 +73,21 @@ def test_float32_matches_float64():
 def test_inverse_softplus():
     y = torch.tensor([1e-3, 0.5, 3.0, 40.0], dtype=torch.float64)
     torch.testing.assert_close(torch.nn.functional.softplus(inverse_softplus(y)), y)
+
+
+def test_completion_through_the_prior_part_equals_a_second_completion():
+    """Generator.coefficients reuses the prior's completed boundary part (completion is affine in
+    c_f): it must equal completing ``flat guess + c`` from scratch."""
+    from se3gym.generator.prior import flat_free
+    from se3gym.trajectory import complete_coefficients
+
+    from _gen_helpers import problems, tiny_model
+
+    model = tiny_model(perturb=0.05).double()
+    ps = problems("WCB", "MM", 6, seed=3)
+    bd = ps.boundary()
+    with torch.no_grad():
+        out = model.raw(bd, ps.W)
+        got = model.coefficients(out["c"], bd, out["T"], out["log_g"])
+        want = complete_coefficients(flat_free(bd, out["T"], 3, 12, out["log_g"]) + out["c"], bd, out["T"], 3)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-10)
