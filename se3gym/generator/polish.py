@@ -211,7 +211,7 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
         b = idx.numel()
         if b == 0:
             break
-        ci, Ti, Wi, mui = c[idx], T[idx], W[idx], mu[idx]
+        ci, Ti, mui = c[idx], T[idx], mu[idx]
         a = base(Ti, idx) + ci @ M
         R0, JR = residual_jacobian(a, Ti, L[idx], s, M, nodes, sw, gamma[idx])  # (b, m), (b, m, nv)
         r, Jp = pose_jacobian(a, Ti, g_inv[idx], n_steps, M, grid=grid)  # (b, 6), (b, 6, nv)

@@ -33,7 +33,7 @@ from torch import Tensor
 from torch.func import jacrev
 
 from se3gym.geometry import se3
-from se3gym.geometry.lie import Ad, _skew
+from se3gym.geometry.lie import _skew
 from se3gym.trajectory import TwistPolynomial
 
 
