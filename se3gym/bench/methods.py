@@ -437,8 +437,9 @@ def run(args: argparse.Namespace) -> int:
         T_ours[fam] = records[fam]["ours"]["T"] if "ours" in methods else run_family(gen, "ours", ps, None, args)["T"]
     tasks = []
     for fam, m in [(fam, m) for fam in families for m in methods if m in SOLVER_FUNCS]:
-        if cache.get(fam, m) is not None:
-            records[fam][m] = cache.get(fam, m)
+        cached = cache.get(fam, m)
+        if cached is not None:
+            records[fam][m] = cached
             done(fam, m)
         else:
             tasks.append((fam, m))

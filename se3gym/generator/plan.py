@@ -231,8 +231,7 @@ def _laurent_in_T(a0_exact, T: Tensor, s: int, T_max: float):
     coefficients at ``c = 0`` are a Laurent polynomial in T (the twist derivative data enter the
     normalised coefficients as ``T^k xi^(k)``, the flat prior through ``log(g) / T``), fitted once
     per problem at :data:`_FIT_T` (least squares) with powers ``T^-1 .. T^(s-1)`` (one more than the
-    form needs) and
-    checked at the network's T and at both ends of ``[T_EPS, T_max]``; where the check fails (a
+    form needs) and checked at the network's T and at both ends of ``[T_EPS, T_max]``; where the check fails (a
     model whose completion has another form) the exact map is returned instead. The fit agrees to
     ~1e-11 relative; ``a0_of.exact`` is the exact map (for the final coefficients).
     """
@@ -365,6 +364,7 @@ def _propose(gen, boundary: Boundary, W: Tensor, refine, tol: float, max_iter: i
         raise ValueError(f"polish_iterations must be an int >= 1, got {polish_iterations!r}")
     batch = _check(boundary, W)
     bd_f, W_f = _flatten(boundary, W, batch)
+    g_goal = bd_f.relative()  # (B, 4, 4) the goal from I, used twice below
     f = features(bd_f, W_f, gen.cfg.embed_delta)
     flags = {k: m.reshape(batch) for k, m in distribution_flags(gen, bd_f, W_f, f).items()}
     ood = _warn_ood(flags, batch, W.device, warn)
@@ -382,7 +382,7 @@ def _propose(gen, boundary: Boundary, W: Tensor, refine, tol: float, max_iter: i
         errors = res.initial_error.to(c.dtype), res.pose_error.to(c.dtype), res.iterations, res.converged
     elif measure:
         poly = TwistPolynomial.from_normalized(gen.coefficients(c, bd_f, out["T"], out["log_g"]), out["T"])
-        raw_err = pose_error(poly.end_pose(gen.cfg.n_steps), bd_f.relative(), W_f)
+        raw_err = pose_error(poly.end_pose(gen.cfg.n_steps), g_goal, W_f)
         errors = raw_err, raw_err, torch.zeros(B, dtype=torch.int64), raw_err <= tol
     T = out["T"].reshape(batch)
     if errors is not None:
@@ -394,6 +394,6 @@ def _propose(gen, boundary: Boundary, W: Tensor, refine, tol: float, max_iter: i
                         time_ms=1e3 * (time.perf_counter() - t0))
     fields = [getattr(bd_f, k).reshape(batch + getattr(bd_f, k).shape[1:]) for k in ("xi0", "xiT", "dxi0", "dxiT")]
     eye = torch.eye(4, dtype=bd_f.dtype, device=W.device).expand(batch + (4, 4))
-    rel = Boundary._trusted(eye, bd_f.relative().reshape(batch + (4, 4)), *fields)  # bd_f was checked
+    rel = Boundary._trusted(eye, g_goal.reshape(batch + (4, 4)), *fields)  # bd_f was checked
     return Proposal(gen=gen, c=c.reshape(batch + c.shape[1:]), tau=out["tau"].reshape(batch), boundary=rel,
                     log_g=out["log_g"].reshape(batch + (6,)), info=info)
