@@ -45,6 +45,9 @@ def main(argv: list[str] | None = None) -> int:
         top.parse_args(argv[:1])  # exits with argparse's error naming the valid choices
         return 2
     name = argv[0]
+    from se3gym.perf import tune_from_env
+
+    tune_from_env()  # glibc keeps freed tensor memory: batched planning ~1.4x faster (se3gym.perf)
     module = importlib.import_module(COMMANDS[name][0])
     parser = argparse.ArgumentParser(prog=f"se3gym {name}", description=COMMANDS[name][1])
     module.build_parser(parser)

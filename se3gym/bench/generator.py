@@ -5,7 +5,8 @@ Times (best of ``--repeats`` after one warm-up, this process, ``--threads`` torc
 - batch plan + integration: ``gen.plan`` on ``--batch`` problems, then the poses on a
   ``n_steps``-step Magnus-4 grid (what a user needs to fly the plan);
 - single plan: ``gen.plan`` on one problem (batch 1);
-- refinement: the extra time of ``refine=True`` for the batch, and for one problem;
+- refinement: the extra time of ``refine=True`` for the batch (default tolerance 1e-10, and the
+  issue's 1e-6), and for one problem;
 - energy refinement: the extra time of ``refine="energy"`` (energy polish at the network's T, then
   the pose refinement) for the batch and for one problem, with the mean energy ``J_s`` before
   and after (pose-refined vs energy-refined plans of the same problems);
@@ -75,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
 
     from se3gym.generator import Generator
     from se3gym.geometry import metrics
+    from se3gym.perf import allocator_tuned
 
     for name in ("batch", "repeats", "threads"):
         if getattr(args, name) < 1:
@@ -94,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
 
     t_batch = _best(batch_plan, args.repeats)
     t_batch_refine = _best(lambda: gen.plan(bd, W, refine=True, warn=False).poses(n_steps), args.repeats)
+    t_batch_refine6 = _best(lambda: gen.plan(bd, W, refine=True, tol=1e-6, warn=False).poses(n_steps), args.repeats)
     t_single = _best(lambda: gen.plan(one_bd, one_W, warn=False), args.repeats)
     t_single_refine = _best(lambda: gen.plan(one_bd, one_W, refine=True, warn=False), args.repeats)
     t_batch_energy = _best(lambda: gen.plan(bd, W, refine="energy", warn=False).poses(n_steps), max(1, args.repeats // 2))
@@ -105,9 +108,11 @@ def run(args: argparse.Namespace) -> int:
     J_energy = energy_refined.to(torch.float64).energy(W64, gen.s)
     result = {
         "machine": machine_info(), "checkpoint": str(args.checkpoint or "assets/generator.pt"),
+        "allocator_tuned": allocator_tuned(),
         "batch": args.batch, "n_steps": n_steps,
         "batch_plan_integrate_ms": 1e3 * t_batch,
         "batch_refine_extra_ms": 1e3 * (t_batch_refine - t_batch),
+        "batch_refine_tol1e-6_extra_ms": 1e3 * (t_batch_refine6 - t_batch),
         "single_plan_ms": 1e3 * t_single,
         "single_refine_extra_ms": 1e3 * (t_single_refine - t_single),
         "refine_iterations_max": info.max_iterations,
@@ -131,7 +136,8 @@ def run(args: argparse.Namespace) -> int:
     rows = [[k, v] for k, v in result.items() if k != "machine"]
     md = "# Generator speed\n\n" + markdown_table(["figure", "value"], rows) + "\n\n" + (
         f"Machine: {result['machine']['cpu']}, {result['machine']['cpu_count']} CPUs, torch "
-        f"{result['machine']['torch']}, {args.threads} threads. Best of {args.repeats} after a warm-up.")
+        f"{result['machine']['torch']}, {args.threads} threads. Best of {args.repeats} after a warm-up. "
+        f"Allocator tuned (`se3gym.perf`): {'yes' if result['allocator_tuned'] else 'no'}.")
     print(md)
     j, m = write_results(args.out, "generator", result, md)
     print(f"wrote {j} and {m}")

@@ -123,13 +123,14 @@ class GeneratorConfig:
         return cls.make(network=net, limits=d.pop("limits", None), **d)
 
 
-def features(boundary: Boundary, W: Tensor, delta: float = 1e-6) -> Tensor:
+def features(boundary: Boundary, W: Tensor, delta: float = 1e-6, g_rel: Tensor | None = None) -> Tensor:
     """Network inputs ``(..., N_FEATURES)`` of problems ``boundary`` under metrics ``W``.
 
     Layout (see ``network.TOKENS``): ``R[:, :2]`` row-major (6) and translation (3) of the relative
     pose; ``log(g)`` (6); ``xi0, xiT, dxi0, dxiT`` (24); ``metrics.embed(W, delta)`` (21).
+    ``g_rel``: the relative pose ``boundary.relative()`` if the caller has it.
     """
-    g = boundary.relative()
+    g = boundary.relative() if g_rel is None else g_rel
     batch = torch.broadcast_shapes(boundary.shape, W.shape[:-2])
     g = g.expand(batch + (4, 4))
     parts = [g[..., :3, :2].reshape(batch + (6,)), g[..., :3, 3], se3.log(g, check=False)]
@@ -172,10 +173,13 @@ class Generator(nn.Module):
         self.feat_lo.copy_(f.amin(0))
         self.feat_hi.copy_(f.amax(0))
 
-    def raw(self, boundary: Boundary, W: Tensor, feats: Tensor | None = None) -> dict[str, Tensor]:
+    def raw(self, boundary: Boundary, W: Tensor, feats: Tensor | None = None,
+            g_rel: Tensor | None = None) -> dict[str, Tensor]:
         """Network outputs with the prior added: ``c`` (..., 6, n_out), ``tau`` (...), ``T`` (...),
-        ``feats`` (..., N_FEATURES), ``log_g`` (..., 6). ``feats``: precomputed :func:`features`."""
-        f = features(boundary, W, self.cfg.embed_delta) if feats is None else feats
+        ``feats`` (..., N_FEATURES), ``log_g`` (..., 6). ``feats``: precomputed :func:`features`;
+        ``g_rel``: precomputed ``boundary.relative()``."""
+        g_rel = boundary.relative() if g_rel is None else g_rel
+        f = features(boundary, W, self.cfg.embed_delta, g_rel) if feats is None else feats
         wdtype = self.net.input_shift.dtype
         # the weights keep their own dtype (float32 shipped); outputs return to the problem's dtype
         c_net, tau_net = self.net(f.to(wdtype))
@@ -184,7 +188,7 @@ class Generator(nn.Module):
         lim = self.cfg.limits
         if self.cfg.prior:
             # log_g[..., :3] is the rotation vector of g0^-1 gT: its angle need not be recomputed
-            T_hint = lim.duration_hint(boundary.relative(), angle=log_g[..., :3].norm(dim=-1)).expand(tau_net.shape)
+            T_hint = lim.duration_hint(g_rel, angle=log_g[..., :3].norm(dim=-1)).expand(tau_net.shape)
             tau = inverse_softplus((T_hint - T_EPS).clamp_min(1e-3)) + tau_net
         else:
             tau = tau_net

@@ -95,8 +95,12 @@ class _FiLMBlock(nn.Module):
         self.norm = nn.LayerNorm(width)
 
     def forward(self, h: Tensor, z: Tensor) -> Tensor:
-        gamma, beta = self.film(z).chunk(2, dim=-1)
-        return nn.functional.silu(self.norm((1.0 + gamma) * self.lin(h) + beta) + h)
+        return self.modulated(h, self.film(z))
+
+    def modulated(self, h: Tensor, film: Tensor) -> Tensor:
+        """The block with its FiLM output ``film = self.film(z)`` (..., 2 width) given."""
+        gamma, beta = film.chunk(2, dim=-1)
+        return nn.functional.silu(self.norm(torch.addcmul(beta, 1.0 + gamma, self.lin(h))) + h)
 
 
 class _LowRankBlock(nn.Module):
@@ -146,6 +150,7 @@ class TrajectoryNet(nn.Module):
             self.blocks = nn.ModuleList([_LowRankBlock(w, cfg.metric_dim, cfg.rank) for _ in range(cfg.depth)])
         if cfg.refine_block:
             self.refine = nn.Sequential(nn.LayerNorm(w), nn.Linear(w, w), nn.SiLU(), nn.Linear(w, w))
+        self._fused_cache: dict = {}  # inference copies of concatenated parameters (see _fused)
         self.head_c = nn.Linear(w, 6 * cfg.n_out)
         self.head_tau = nn.Linear(w, 1)
         nn.init.normal_(self.head_c.weight, std=1e-3)
@@ -160,18 +165,51 @@ class TrajectoryNet(nn.Module):
         self.input_shift.copy_(f.mean(0))
         self.input_scale.copy_(f.std(0).clamp_min(1e-3))
 
+    def _fused(self, name: str, parts: list[Tensor], build) -> Tensor:
+        """``build(parts)`` (a concatenation of parameters), cached for inference: rebuilt while
+        autograd records (gradients must flow to the parts) or when a part changed in place."""
+        if torch.is_grad_enabled():
+            return build(parts)
+        key = tuple((id(p), p.data_ptr(), p._version, p.dtype) for p in parts)
+        hit = self._fused_cache.get(name)
+        if hit is None or hit[0] != key:
+            hit = (key, build(parts))
+            self._fused_cache[name] = hit
+        return hit[1]
+
+    def _attend(self, h: Tensor, x: Tensor) -> Tensor:
+        """Boundary attention of one query per problem, (B, width) -> (B, width): the
+        ``nn.MultiheadAttention`` of ``self.attn`` written out (its parameters, no dropout), with the
+        token projections as one block-diagonal layer; the same map in far fewer operations."""
+        d, nh = self.cfg.attn_dim, self.cfg.heads
+        F = nn.functional
+        w_tok = self._fused("w_tok", [p.weight for p in self.token_proj], lambda w: torch.block_diag(*w))
+        b_tok = self._fused("b_tok", [p.bias for p in self.token_proj], torch.cat)  # (n_tok d, N_FEATURES), (n_tok d,)
+        tokens = F.linear(x, w_tok, b_tok).unflatten(-1, (len(TOKENS), d)) + self.token_pos  # (B, n_tok, d)
+        w_in, b_in = self.attn.in_proj_weight, self.attn.in_proj_bias
+        q = F.linear(self.query(h), w_in[:d], b_in[:d]).unflatten(-1, (nh, d // nh))  # (B, nh, dh)
+        k, v = F.linear(tokens, w_in[d:], b_in[d:]).unflatten(-1, (2, nh, d // nh)).unbind(-3)  # (B, n_tok, nh, dh)
+        p = torch.softmax(torch.einsum("bhe,bthe->bht", q, k) * (d // nh) ** -0.5, dim=-1)
+        att = torch.einsum("bht,bthe->bhe", p, v).flatten(-2)
+        att = self.attn.out_proj(att)
+        return self.attn_norm(h + self.attn_out(att))
+
     def forward(self, features: Tensor) -> tuple[Tensor, Tensor]:
         batch = features.shape[:-1]
         x = ((features - self.input_shift) / self.input_scale).reshape(-1, N_FEATURES)
         z = self.metric_enc(x[:, 39:60])
         h = self.inp(x)
         if self.cfg.attention:
-            tokens = torch.stack([p(x[:, a:b]) for p, (a, b) in zip(self.token_proj, TOKENS)], 1)
-            tokens = tokens + self.token_pos
-            att, _ = self.attn(self.query(h)[:, None, :], tokens, tokens, need_weights=False)
-            h = self.attn_norm(h + self.attn_out(att[:, 0]))
-        for blk in self.blocks:
-            h = blk(h, z)
+            h = self._attend(h, x)
+        if self.cfg.cond == "film":  # every block's FiLM from one layer
+            w = self._fused("w_film", [blk.film.weight for blk in self.blocks], torch.cat)
+            b = self._fused("b_film", [blk.film.bias for blk in self.blocks], torch.cat)
+            films = nn.functional.linear(z, w, b)
+            for blk, film in zip(self.blocks, films.chunk(len(self.blocks), dim=-1)):
+                h = blk.modulated(h, film)
+        else:
+            for blk in self.blocks:
+                h = blk(h, z)
         if self.cfg.refine_block:
             h = h + self.refine(h)
         c_f = self.head_c(h).reshape(*batch, 6, self.cfg.n_out)

@@ -365,10 +365,10 @@ def _propose(gen, boundary: Boundary, W: Tensor, refine, tol: float, max_iter: i
     batch = _check(boundary, W)
     bd_f, W_f = _flatten(boundary, W, batch)
     g_goal = bd_f.relative()  # (B, 4, 4) the goal from I, used twice below
-    f = features(bd_f, W_f, gen.cfg.embed_delta)
+    f = features(bd_f, W_f, gen.cfg.embed_delta, g_goal)
     flags = {k: m.reshape(batch) for k, m in distribution_flags(gen, bd_f, W_f, f).items()}
     ood = _warn_ood(flags, batch, W.device, warn)
-    out = gen.raw(bd_f, W_f, f)
+    out = gen.raw(bd_f, W_f, f, g_goal)
     c, B, info = out["c"], W_f.shape[0], None
     errors = None
     if mode and B:

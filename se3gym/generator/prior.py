@@ -85,6 +85,18 @@ def flat_maps(degree: int, s: int) -> tuple[np.ndarray, np.ndarray]:
     return np.array([[float(x) for x in row] for row in L1]), np.array([float(x) for x in h])
 
 
+_FLAT: dict = {}
+
+
+def _flat_tensors(degree: int, s: int, dtype: torch.dtype, device) -> tuple[Tensor, Tensor]:
+    """:func:`flat_maps` as cached tensors."""
+    key = (degree, s, dtype, device)
+    if key not in _FLAT:
+        L1, h = flat_maps(degree, s)
+        _FLAT[key] = torch.as_tensor(L1, dtype=dtype, device=device), torch.as_tensor(h, dtype=dtype, device=device)
+    return _FLAT[key]
+
+
 def flat_free(boundary: Boundary, T: Tensor, s: int, degree: int, log_g: Tensor | None = None) -> Tensor:
     """Free coefficients ``c_f`` (..., 6, n_f) of the flat guess (normalised time, twist units).
 
@@ -101,9 +113,7 @@ def flat_free_and_part(boundary: Boundary, T: Tensor, s: int, degree: int,
                        log_g: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """:func:`flat_free` and the completed boundary part ``a_part`` (..., 6, n+1) it is built on
     (the coefficients at ``c_f = 0``): any completion is ``a_part + c_f @ homogeneous(degree, s).T``."""
-    L1, h = flat_maps(degree, s)
-    L1 = torch.as_tensor(L1, dtype=T.dtype, device=T.device)
-    h = torch.as_tensor(h, dtype=T.dtype, device=T.device)
+    L1, h = _flat_tensors(degree, s, T.dtype, T.device)
     nf = n_free(degree, s)
     zeros = T.new_zeros(T.shape + (6, nf))
     a_part = complete_coefficients(zeros, boundary, T, s)  # (..., 6, n+1)

@@ -21,7 +21,7 @@ under ``xi -> xi + dxi`` moves the end pose to ``g_hat_T exp(eta)`` with
 ``eta = int_0^T Ad(g(T)^-1 g(t)) dxi(t) dt``, and ``log(X exp(eta)) = log X + J_r(r)^-1 eta + O(eta^2)``
 with ``J_r(r) = J_l(-r)``. The integral runs by Simpson's rule over the integrator's grid poses, so
 J is exact up to O(h^4): the iteration still converges (each step gains several digits) and costs
-one pose sweep. ``jacobian="autograd"`` takes the exact Jacobian of the discrete map with
+one pose sweep per candidate (whose grid poses give the next Jacobian). ``jacobian="autograd"`` takes the exact Jacobian of the discrete map with
 ``torch.func.jacrev`` (slow; tests compare the two).
 """
 from __future__ import annotations
@@ -33,6 +33,7 @@ from torch import Tensor
 from torch.func import jacrev
 
 from se3gym.geometry import se3
+from se3gym.trajectory import integrate
 from se3gym.geometry.lie import _skew
 from se3gym.trajectory import TwistPolynomial
 
@@ -73,6 +74,33 @@ def jacobian_grid(M: Tensor, n_steps: int) -> tuple[Tensor, Tensor]:
     return (u[:, None] ** torch.arange(M.shape[1], dtype=M.dtype)) @ M.T, _simpson(n_steps, M.dtype)
 
 
+def _end_residual(R: Tensor, d: Tensor, g_inv: Tensor) -> Tensor:
+    """``log(g_inv g_hat_T)`` (b, 6) from grid pose planes R (3, 3, Q, b), d (3, Q, b)."""
+    return se3.log(g_inv @ se3.assemble_planes(R[:, :, -1], d[:, -1]), check=False)
+
+
+def _jacobian_planes(R: Tensor, d: Tensor, r: Tensor, T: Tensor, grid: tuple[Tensor, Tensor]) -> Tensor:
+    """Linearised Jacobian (b, 6, 6 n_c) of the pose residual ``r`` (b, 6) from the grid pose planes
+    R (3, 3, Q, b), d (3, Q, b) of the current iterate (:func:`pose_jacobian`)."""
+    phi, wq = grid
+    b = r.shape[0]
+    # Ad(G_T^-1 G_q) = Ad(G_T^-1) Ad(G_q) and Ad(g) = [[R, 0], [hat(d) R, R]]: the quadrature
+    # sum_q w_q phi_q Ad(G_q) needs only the weighted sums of R_q and hat(d_q) R_q (no 6x6 blocks)
+    D = torch.stack([integrate._cross0(d, R[:, j]) for j in range(3)], 1)  # hat(d) R, (3, 3, Q, b)
+    S = torch.matmul((wq[:, None] * phi).T, torch.cat((R, D)).reshape(18, -1, b))  # (18, n_c, b)
+    S = S.permute(2, 0, 1).reshape(b, 2, 3, 3, -1)
+    SR, SD = S[:, 0], S[:, 1]  # (b, 3, 3, n_c)
+    RT, dT = R[:, :, -1].permute(2, 0, 1), d[:, -1].T  # the end pose
+    Rh = RT.transpose(-1, -2)  # Ad(G_T^-1) = [[Rh, 0], [hat(dh) Rh, Rh]], dh = -Rh dT
+    Dh = _skew(-(Rh @ dT.unsqueeze(-1)).squeeze(-1)) @ Rh
+    top = torch.einsum("bij,bjkl->bikl", Rh, SR)
+    low_left = torch.einsum("bij,bjkl->bikl", Dh, SR) + torch.einsum("bij,bjkl->bikl", Rh, SD)
+    J_eta = torch.cat((torch.cat((top, torch.zeros_like(top)), 2), torch.cat((low_left, top), 2)), 1)
+    J_eta = J_eta * T[:, None, None, None]  # (b, 6, 6, n_c)
+    Jr_inv = torch.linalg.inv(se3.left_jacobian(-r))
+    return torch.einsum("bij,bjkl->bikl", Jr_inv, J_eta).reshape(b, 6, -1)
+
+
 def pose_jacobian(a: Tensor, T: Tensor, g_inv: Tensor, n_steps: int, M: Tensor,
                   with_jacobian: bool = True, grid: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor | None]:
     """Pose residual ``r = log(g_target^-1 g_hat_T)`` (b, 6) of normalised coefficients ``a``
@@ -82,31 +110,18 @@ def pose_jacobian(a: Tensor, T: Tensor, g_inv: Tensor, n_steps: int, M: Tensor,
     poly = TwistPolynomial.from_normalized(a, T)
     if not with_jacobian:
         return se3.log(g_inv @ poly.end_pose(n_steps), check=False), None
-    phi, wq = jacobian_grid(M, n_steps) if grid is None else grid
-    G = poly.poses(n_steps)  # (b, N+1, 4, 4)
-    r = se3.log(g_inv @ G[:, -1], check=False)
-    # Ad(G_T^-1 G_q) = Ad(G_T^-1) Ad(G_q) and Ad(g) = [[R, 0], [hat(d) R, R]]: the quadrature
-    # sum_q w_q phi_q Ad(G_q) needs only the weighted sums of R_q and hat(d_q) R_q (no 6x6 blocks)
-    b = a.shape[0]
-    R, d = G[..., :3, :3], G[..., :3, 3]
-    D = torch.linalg.cross(d.unsqueeze(-2).expand_as(R), R.transpose(-1, -2), dim=-1).transpose(-1, -2)  # hat(d) R
-    wphi = wq[:, None] * phi  # (N+1, n_c)
-    SR = (R.reshape(b, -1, 9).transpose(1, 2) @ wphi).reshape(b, 3, 3, -1)  # (b, 3, 3, n_c)
-    SD = (D.reshape(b, -1, 9).transpose(1, 2) @ wphi).reshape(b, 3, 3, -1)
-    h = se3.inverse(G[:, -1])  # Ad(h) = [[Rh, 0], [hat(dh) Rh, Rh]]
-    Rh, Dh = h[:, :3, :3], _skew(h[:, :3, 3]) @ h[:, :3, :3]
-    top = torch.einsum("bij,bjkl->bikl", Rh, SR)
-    low_left = torch.einsum("bij,bjkl->bikl", Dh, SR) + torch.einsum("bij,bjkl->bikl", Rh, SD)
-    J_eta = torch.cat((torch.cat((top, torch.zeros_like(top)), 2), torch.cat((low_left, top), 2)), 1)
-    J_eta = J_eta * T[:, None, None, None]  # (b, 6, 6, n_c)
-    Jr_inv = torch.linalg.inv(se3.left_jacobian(-r))
-    return r, torch.einsum("bij,bjkl->bikl", Jr_inv, J_eta).reshape(b, 6, -1)
+    R, d = integrate.pose_planes(poly, n_steps)
+    r = _end_residual(R, d, g_inv)
+    return r, _jacobian_planes(R, d, r, T, jacobian_grid(M, n_steps) if grid is None else grid)
 
 
 def gauss_newton(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor, W: Tensor, n_steps: int, *,
                  tol: float = 1e-10, max_iter: int = 10, mu0: float = 1e-9,
                  jacobian: str = "linearized") -> RefineResult:
     """Batched Levenberg-Marquardt on the terminal pose (module docstring).
+
+    Each candidate's grid poses are integrated once: their last pose decides the step, and an
+    accepted candidate's poses give the next linearised Jacobian (no second pose sweep).
 
     Args:
         a0: (B, 6, n+1) normalised coefficients at ``c = 0`` (float64).
@@ -139,36 +154,45 @@ def gauss_newton(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor,
     def err(r: Tensor, idx: Tensor) -> Tensor:
         return (r * (W[idx] @ r.unsqueeze(-1)).squeeze(-1)).sum(-1)
 
-    def jac_linearized(c: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
-        return pose_jacobian(a0[idx] + c @ M, T[idx], g_inv[idx], n_steps, M, grid=grid)
+    def sweep(c: Tensor, idx: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Grid pose planes and the residual of iterates ``c`` of the problems ``idx``."""
+        R, d = integrate.pose_planes(plan(c, idx), n_steps)
+        return R, d, _end_residual(R, d, g_inv[idx])
 
-    def jac_autograd(c: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
+    def jac(c: Tensor, idx: Tensor, R: Tensor, d: Tensor, r: Tensor) -> Tensor:
+        if jacobian == "linearized":
+            return _jacobian_planes(R, d, r, T[idx], grid)
         with torch.enable_grad():
             J = jacrev(lambda x: residual(x, idx).sum(0))(c)  # (6, b, 6, n_c)
-        return residual(c, idx), J.permute(1, 0, 2, 3).reshape(len(idx), 6, -1)
+        return J.permute(1, 0, 2, 3).reshape(len(idx), 6, -1)
 
-    jac = jac_linearized if jacobian == "linearized" else jac_autograd
     B = c0.shape[0]
-    every = torch.arange(B)
+    idx = torch.arange(B)  # the problems still iterating, and the grid poses of their iterates:
     c = c0.clone()
-    e = err(residual(c, every), every)
+    R, d, r = sweep(c, idx)
+    e = err(r, idx)
     e0 = e.clone()
     iters = torch.zeros(B, dtype=torch.int64)
     mu = torch.full((B,), mu0, dtype=c.dtype)
     for _ in range(max_iter):
-        active = e > tol
-        if not bool(active.any()):
+        going = e[idx] > tol
+        if not bool(going.any()):
             break
-        idx = active.nonzero().squeeze(-1)
-        ca, ea = c[idx], e[idx]
-        r, J = jac(ca, idx)
+        if not bool(going.all()):  # the active set shrinks: keep the poses of those left
+            sel = going.nonzero().squeeze(-1)
+            idx, R, d = idx[sel], R.index_select(-1, sel), d.index_select(-1, sel)
+        ca, ea, ra = c[idx], e[idx], r[idx]
+        J = jac(ca, idx, R, d, ra)
         A = J @ J.transpose(-1, -2) + (mu[idx] * ea)[:, None, None] * Winv[idx]
-        step = -(J.transpose(-1, -2) @ torch.linalg.solve(A, r.unsqueeze(-1))).squeeze(-1)
+        step = -(J.transpose(-1, -2) @ torch.linalg.solve(A, ra.unsqueeze(-1))).squeeze(-1)
         cand = ca + step.reshape(ca.shape)
-        e_new = err(residual(cand, idx), idx)
+        Rn, dn, rn = sweep(cand, idx)
+        e_new = err(rn, idx)
         ok = torch.isfinite(e_new) & (e_new < ea)
         c[idx] = torch.where(ok[:, None, None], cand, ca)
         e[idx] = torch.where(ok, e_new, ea)
+        r[idx] = torch.where(ok[:, None], rn, ra)
+        R, d = torch.where(ok, Rn, R), torch.where(ok, dn, d)
         mu[idx] = torch.where(ok, mu[idx] * 0.1, mu[idx] * 10.0).clamp(1e-15, 1e6)
         iters[idx] += 1
     return RefineResult(c=c, pose_error=e, iterations=iters, converged=e <= tol, initial_error=e0)

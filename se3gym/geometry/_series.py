@@ -127,6 +127,16 @@ def evaluate_many(kinds: tuple[str, ...], t: Tensor,
     return torch.where(t.unsqueeze(-1) < t_s, series, closed)
 
 
+_wrapped = getattr(getattr(torch._C, "_functorch", None), "is_functorch_wrapped_tensor", None)
+
+
+def _plain(t: Tensor) -> bool:
+    """``t`` is an ordinary tensor outside autograd and functorch transforms (vmap, jacrev)."""
+    if torch.is_grad_enabled() and t.requires_grad:
+        return False
+    return _wrapped is not None and not _wrapped(t)
+
+
 def horner(kind: str, t: Tensor) -> Tensor:
     """Coefficient ``kind`` at ``t >= 0`` (...) -> (...), one plane at a time: the series by Horner's
     rule below ``SWITCH``'s point, the closed form above (at the switch point where the series is
@@ -135,8 +145,11 @@ def horner(kind: str, t: Tensor) -> Tensor:
     t_s, n = SWITCH[kind][t.dtype]
     c = TAYLOR[kind][:n]
     s = torch.full_like(t, c[-1])
+    plain = _plain(t)  # no autograd or functorch transform sees t: in place, and a data-dependent branch
     for a in reversed(c[:-1]):
-        s = s * t + a
+        s = s.mul_(t).add_(a) if plain else s * t + a
+    if plain and (t.numel() == 0 or float(t.max()) < t_s):  # all on the series side (small steps)
+        return s
     return torch.where(t < t_s, s, _closed(kind, torch.clamp(t, min=t_s)))
 
 

@@ -32,10 +32,10 @@ def _assemble(R: Tensor, d: Tensor) -> Tensor:
     return torch.cat((top, _BOTTOM[key].expand(top.shape[:-2] + (1, 4))), -2)
 
 
-def _exp(xi: Tensor) -> Tensor:
-    # component planes (contiguous copies): elementwise work on them is several times faster than
-    # on (..., 3) vectors with stacks, crosses and small matmuls (the integrators' hot path)
-    wx, wy, wz, vx, vy, vz = xi.movedim(-1, 0).contiguous().unbind(0)
+def exp_planes(wx: Tensor, wy: Tensor, wz: Tensor, vx: Tensor, vy: Tensor, vz: Tensor) -> tuple[Tensor, Tensor]:
+    """:func:`exp` on component planes (equal-shaped tensors ``S``, one per twist component):
+    returns ``(R, d)``, (3, 3, *S) and (3, *S). Elementwise work on planes is several times faster
+    than on (..., 3) vectors with stacks, crosses and small matmuls (the integrators' hot path)."""
     t = wx * wx + wy * wy + wz * wz
     A, B, C = (_series.horner(k, t) for k in ("sinc", "cosc", "sinc3"))
     Ax, Ay, Az = A * wx, A * wy, A * wz
@@ -43,13 +43,27 @@ def _exp(xi: Tensor) -> Tensor:
     bxy, bxz, byz = Bx * wy, Bx * wz, By * wz
     cx, cy, cz = wy * vz - wz * vy, wz * vx - wx * vz, wx * vy - wy * vx  # w x v
     ccx, ccy, ccz = wy * cz - wz * cy, wz * cx - wx * cz, wx * cy - wy * cx  # w x (w x v)
-    zero = torch.zeros_like(t)
     # R = I + A hat(w) + B hat(w)^2,  d = V(w) v = v + B w x v + C w x (w x v)
-    rows = (1 - By * wy - Bz * wz, bxy - Az, bxz + Ay, vx + B * cx + C * ccx,
-            bxy + Az, 1 - Bx * wx - Bz * wz, byz - Ax, vy + B * cy + C * ccy,
-            bxz - Ay, byz + Ax, 1 - Bx * wx - By * wy, vz + B * cz + C * ccz,
-            zero, zero, zero, zero + 1)
-    return torch.stack(rows, 0).movedim(0, -1).unflatten(-1, (4, 4))
+    R = torch.stack((1 - By * wy - Bz * wz, bxy - Az, bxz + Ay,
+                     bxy + Az, 1 - Bx * wx - Bz * wz, byz - Ax,
+                     bxz - Ay, byz + Ax, 1 - Bx * wx - By * wy), 0).unflatten(0, (3, 3))
+    d = torch.stack((vx + B * cx + C * ccx, vy + B * cy + C * ccy, vz + B * cz + C * ccz), 0)
+    return R, d
+
+
+def assemble_planes(R: Tensor, d: Tensor) -> Tensor:
+    """(*S, 4, 4) poses ``[[R, d], [0, 1]]`` from planes R (3, 3, *S) and d (3, *S)."""
+    S = R.shape[2:]
+    top = torch.cat((R, d.unsqueeze(1)), 1).movedim((0, 1), (-2, -1))  # (*S, 3, 4)
+    key = (R.dtype, R.device)
+    if key not in _BOTTOM:
+        _BOTTOM[key] = torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=R.dtype, device=R.device)
+    return torch.cat((top, _BOTTOM[key].expand(S + (1, 4))), -2)
+
+
+def _exp(xi: Tensor) -> Tensor:
+    R, d = exp_planes(*xi.movedim(-1, 0).contiguous().unbind(0))
+    return assemble_planes(R, d)
 
 
 def exp(xi: Tensor) -> Tensor:

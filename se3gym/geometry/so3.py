@@ -90,6 +90,8 @@ def _log(R: Tensor) -> Tensor:
     r = torch.sqrt(torch.where(general, s2, torch.ones_like(s2)))
     scale = torch.where(small, _series.series("log_scale", s2), torch.atan2(r, c) / r)
     w_regular = scale[..., None] * s
+    if _series._plain(R) and not bool(near_pi.any()):  # no rotation near pi: skip that branch
+        return w_regular
 
     # near pi: axis from the symmetric part (R + R^T)/2 - c I = (1 - c) u u^T; the sign from s
     c_pi = torch.where(near_pi, c, -torch.ones_like(c))  # placeholder c = -1 keeps 1 - c = 2

@@ -44,6 +44,19 @@ def _end_inverse(s: int) -> np.ndarray:
     return np.linalg.inv(M)
 
 
+_TABLES: dict = {}
+
+
+def _tables(n: int, s: int, dtype: torch.dtype, device) -> tuple[Tensor, Tensor]:
+    """Cached ``(ff, Minv)``: ff[k, j] = j!/(j-k)! (k = 0..s-2, j = 0..n) and :func:`_end_inverse`."""
+    key = (n, s, dtype, device)
+    if key not in _TABLES:
+        ff = torch.tensor([[float(math.perm(j, k)) for j in range(n + 1)] for k in range(s - 1)], dtype=dtype,
+                          device=device)
+        _TABLES[key] = ff, torch.as_tensor(_end_inverse(s), dtype=dtype, device=device)
+    return _TABLES[key]
+
+
 def complete_coefficients(c_free: Tensor, boundary: Boundary, T: Tensor | float, s: int = 3) -> Tensor:
     """Normalised coefficients (..., 6, n+1) meeting the twist boundary data; see :func:`complete`."""
     _check_s(s)
@@ -74,13 +87,11 @@ def complete_coefficients(c_free: Tensor, boundary: Boundary, T: Tensor | float,
     Tb = T.expand(batch)[..., None]  # (..., 1)
     nb = s - 1
     start = [Tb ** k * boundary.derivative(k, "start") / math.factorial(k) for k in range(nb)]
-    j = torch.arange(n + 1, dtype=c_free.dtype, device=c_free.device)
+    ff, Minv = _tables(n, s, c_free.dtype, c_free.device)
     rhs = []
     for k in range(nb):
-        ff = torch.as_tensor([float(math.perm(int(i), k)) for i in j], dtype=c_free.dtype, device=c_free.device)
-        known = sum(ff[i] * start[i] for i in range(nb)) + c_free @ ff[2 * nb:]
+        known = sum(float(math.perm(i, k)) * start[i] for i in range(nb)) + c_free @ ff[k, 2 * nb:]
         rhs.append(Tb ** k * boundary.derivative(k, "end") - known)
-    Minv = torch.as_tensor(_end_inverse(s), dtype=c_free.dtype, device=c_free.device)
     mid = torch.einsum("rk,k...c->r...c", Minv, torch.stack(rhs, 0))  # (nb, ..., 6)
     low = torch.stack(start + list(mid.unbind(0)), -1)  # (..., 6, 2 nb)
     return torch.cat((low, c_free), -1)

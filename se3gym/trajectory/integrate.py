@@ -29,6 +29,55 @@ def _check(n_steps: object, method: object) -> None:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
 
 
+_NODES: dict = {}  # (n+1, n_steps, method, dtype, device) -> powers of the quadrature nodes
+
+
+def _node_powers(n_coef: int, n_steps: int, method: str, dtype: torch.dtype, device) -> Tensor:
+    """(m N, n+1) powers ``tau^j`` of the nodes, m = 2 Gauss points per step (first points of all
+    steps, then second points) for ``"magnus4"``, m = 1 (left ends) for ``"euler"``."""
+    key = (n_coef, n_steps, method, dtype, device)
+    V = _NODES.get(key)
+    if V is None:
+        k = torch.arange(n_steps, dtype=torch.float64)
+        if method == "euler":
+            tau = k / n_steps
+        else:
+            c = math.sqrt(3.0) / 6.0
+            tau = torch.cat(((k + 0.5 - c) / n_steps, (k + 0.5 + c) / n_steps))
+        V = (tau[:, None] ** torch.arange(n_coef, dtype=torch.float64)).to(dtype=dtype, device=device)
+        if len(_NODES) > 64:
+            _NODES.clear()
+        _NODES[key] = V
+    return V
+
+
+def _cross0(a: Tensor, b: Tensor) -> Tensor:
+    """Cross product of (3, ...) planes."""
+    return torch.stack((a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]))
+
+
+def increment_planes(poly, n_steps: int, method: str = "magnus4") -> Tensor:
+    """:func:`increments` as component planes: (6, n_steps, B), B the flattened batch. ``poly``: a
+    TwistPolynomial, or any curve with its ``twist(tau=...)``, ``T``, ``shape`` and ``dtype``."""
+    a = getattr(poly, "normalized", None)
+    if a is not None:  # a polynomial: the twists at all nodes as one product with the node powers
+        a = a.reshape(-1, 6, a.shape[-1])
+        V = _node_powers(a.shape[-1], n_steps, method, a.dtype, a.device)
+        X = torch.matmul(V, a.permute(1, 2, 0))  # (6, m N, B): the twists at the nodes, as planes
+    else:
+        tau = _node_powers(2, n_steps, method, poly.dtype, None)[:, 1]
+        X = poly.twist(tau=tau).reshape(-1, tau.shape[0], 6).permute(2, 1, 0)
+    h = (torch.as_tensor(poly.T, dtype=X.dtype).reshape(-1) / n_steps)
+    if method == "euler":
+        return h * X
+    X1, X2 = X[:, :n_steps], X[:, n_steps:]
+    w1, v1, w2, v2 = X1[:3], X1[3:], X2[:3], X2[3:]
+    k = (math.sqrt(3.0) / 12.0) * h * h
+    w = 0.5 * h * (w1 + w2) + k * _cross0(w1, w2)
+    v = 0.5 * h * (v1 + v2) + k * (_cross0(w1, v2) - _cross0(w2, v1))
+    return torch.cat((w, v))
+
+
 def increments(poly, n_steps: int, method: str = "magnus4") -> Tensor:
     """Lie-algebra increments of a :class:`~se3gym.trajectory.TwistPolynomial`.
 
@@ -36,15 +85,71 @@ def increments(poly, n_steps: int, method: str = "magnus4") -> Tensor:
         (..., n_steps, 6) ``Omega_k`` (dimensionless rotation [rad] and displacement [m]).
     """
     _check(n_steps, method)
-    k = torch.arange(n_steps, dtype=poly.dtype, device=poly.device)
-    h = (poly.T / n_steps)[..., None, None]
-    if method == "euler":
-        return h * poly.twist(tau=k / n_steps)
-    c = math.sqrt(3.0) / 6.0
-    tau = torch.stack(((k + 0.5 - c) / n_steps, (k + 0.5 + c) / n_steps), -1).reshape(-1)
-    xi = poly.twist(tau=tau).reshape(poly.shape + (n_steps, 2, 6))
-    x1, x2 = xi[..., 0, :], xi[..., 1, :]
-    return 0.5 * h * (x1 + x2) + (math.sqrt(3.0) / 12.0) * h * h * bracket(x1, x2)
+    return increment_planes(poly, n_steps, method).permute(2, 1, 0).reshape(poly.shape + (n_steps, 6))
+
+
+def _mul(Ra: Tensor, da: Tensor, Rb: Tensor, db: Tensor) -> tuple[Tensor, Tensor]:
+    """Product of poses given as planes, R (3, 3, ...) and d (3, ...) (broadcasting)."""
+    R = torch.addcmul(torch.addcmul(Ra[:, :1] * Rb[:1], Ra[:, 1:2], Rb[1:2]), Ra[:, 2:3], Rb[2:3])
+    d = torch.addcmul(torch.addcmul(torch.addcmul(da, Ra[:, 0], db[0]), Ra[:, 1], db[1]), Ra[:, 2], db[2])
+    return R, d
+
+
+def _identity_planes(shape, like: Tensor) -> tuple[Tensor, Tensor]:
+    eye = torch.eye(3, dtype=like.dtype, device=like.device)
+    return eye.reshape((3, 3) + (1,) * len(shape)).expand((3, 3) + tuple(shape)), like.new_zeros((3,) + tuple(shape))
+
+
+def _scan(R: Tensor, d: Tensor, start: tuple[Tensor, Tensor] | None) -> tuple[Tensor, Tensor]:
+    """Inclusive prefix products ``start S_0 S_1 ... S_k`` of step planes R (3, 3, N, B),
+    d (3, N, B): the N steps in ~sqrt(N) chunks, prefixes inside all chunks at once, then the chunk
+    starts, then one product (about 2 sqrt(N) sequential products instead of N)."""
+    N, B = R.shape[2], R.shape[3]
+    c = max(1, math.isqrt(N))
+    nC = -(-N // c)
+    if nC * c > N:  # pad with identity steps
+        Ri, di = _identity_planes((nC * c - N, B), R)
+        R, d = torch.cat((R, Ri), 2), torch.cat((d, di), 1)
+    R, d = R.unflatten(2, (nC, c)), d.unflatten(1, (nC, c))
+    Rs, ds = [R[:, :, :, 0]], [d[:, :, 0]]
+    for j in range(1, c):
+        Rj, dj = _mul(Rs[-1], ds[-1], R[:, :, :, j], d[:, :, j])
+        Rs.append(Rj)
+        ds.append(dj)
+    QR, Qd = [start[0]] if start is not None else [None], [start[1]] if start is not None else [None]
+    for k in range(1, nC):
+        if QR[-1] is None:
+            QR.append(Rs[-1][:, :, k - 1])
+            Qd.append(ds[-1][:, k - 1])
+        else:
+            Rk, dk = _mul(QR[-1], Qd[-1], Rs[-1][:, :, k - 1], ds[-1][:, k - 1])
+            QR.append(Rk)
+            Qd.append(dk)
+    PR, Pd = torch.stack(Rs, 3), torch.stack(ds, 2)  # (3, 3, nC, c, B)
+    if start is None:  # the first chunk starts at I
+        QR[0], Qd[0] = _identity_planes((B,), R)
+    QR, Qd = torch.stack([q.expand(3, 3, B) for q in QR], 2), torch.stack([q.expand(3, B) for q in Qd], 1)
+    R, d = _mul(QR.unsqueeze(3), Qd.unsqueeze(2), PR, Pd)
+    return R.flatten(2, 3)[:, :, :N], d.flatten(1, 2)[:, :N]
+
+
+def _start_planes(g0: Tensor | None, batch, B: int) -> tuple[Tensor, Tensor] | None:
+    if g0 is None:
+        return None
+    g = g0.expand(tuple(batch) + (4, 4)).reshape(B, 4, 4)
+    return g[:, :3, :3].permute(1, 2, 0), g[:, :3, 3].permute(1, 0)
+
+
+def pose_planes(poly, n_steps: int, method: str = "magnus4", g0: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """:func:`poses` as planes (inner helper, arguments trusted): R (3, 3, n_steps+1, B) and
+    d (3, n_steps+1, B), B the flattened batch, the first grid point the start."""
+    Om = increment_planes(poly, n_steps, method)
+    B = Om.shape[-1]
+    R, d = se3.exp_planes(*Om.unbind(0))
+    start = _start_planes(g0, poly.shape, B)
+    R, d = _scan(R, d, start)
+    R0, d0 = _identity_planes((B,), R) if start is None else start
+    return torch.cat((R0.unsqueeze(2), R), 2), torch.cat((d0.unsqueeze(1), d), 1)
 
 
 def _start(poly, g0: Tensor | None) -> Tensor | None:
@@ -74,21 +179,14 @@ def poses(poly, n_steps: int, method: str = "magnus4", g0: Tensor | None = None)
     Returns:
         (..., n_steps+1, 4, 4); the first entry is ``g0``.
     """
+    _check(n_steps, method)
     g0 = _start(poly, g0)
-    # steps first, (N, ..., 4, 4) contiguous, so each step's batch is one contiguous block
-    steps = se3.exp(increments(poly, n_steps, method).movedim(-2, 0)).contiguous()
-    batch = steps.shape[1:-2]
-    start = (torch.eye(4, dtype=poly.dtype, device=poly.device) if g0 is None else g0).expand(batch + (4, 4))
-    if torch.is_grad_enabled() and (steps.requires_grad or start.requires_grad):
-        out = [start]
-        for k in range(n_steps):
-            out.append(out[-1] @ steps[k])
-        return torch.stack(out, -3)
-    out = torch.empty((n_steps + 1,) + batch + (4, 4), dtype=steps.dtype, device=steps.device)
-    out[0] = start
-    for k in range(n_steps):  # in place: no list of N + 1 tensors to stack
-        torch.matmul(out[k], steps[k], out=out[k + 1])
-    return out.movedim(0, -3)
+    batch = poly.shape if g0 is None else torch.broadcast_shapes(poly.shape, g0.shape[:-2])
+    if batch != poly.shape:  # a batch of starts for one polynomial (or the like)
+        a = poly.normalized
+        poly = type(poly).from_normalized(a.expand(tuple(batch) + a.shape[-2:]), poly.T.expand(batch))
+    R, d = pose_planes(poly, n_steps, method, g0)
+    return se3.assemble_planes(R, d).movedim(0, -3).reshape(tuple(batch) + (n_steps + 1, 4, 4))
 
 
 def product(steps: Tensor) -> Tensor:
@@ -105,8 +203,23 @@ def product(steps: Tensor) -> Tensor:
     return x[..., 0, :, :]
 
 
+def _tree(R: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:
+    """Ordered product of step planes R (3, 3, N, B), d (3, N, B) as a pairwise tree: (3, 3, B), (3, B)."""
+    while R.shape[2] > 1:
+        odd = R.shape[2] % 2
+        n = R.shape[2] - odd
+        Rp, dp = _mul(R[:, :, 0:n:2], d[:, 0:n:2], R[:, :, 1::2], d[:, 1::2])
+        if odd:
+            Rp, dp = torch.cat((Rp, R[:, :, -1:]), 2), torch.cat((dp, d[:, -1:]), 1)
+        R, d = Rp, dp
+    return R[:, :, 0], d[:, 0]
+
+
 def end_pose(poly, n_steps: int, method: str = "magnus4", g0: Tensor | None = None) -> Tensor:
     """Pose at ``T``: ``g0 prod_k exp(Omega_k)``, (..., 4, 4)."""
+    _check(n_steps, method)
     g0 = _start(poly, g0)
-    g = product(se3.exp(increments(poly, n_steps, method)))
+    Om = increment_planes(poly, n_steps, method)
+    R, d = _tree(*se3.exp_planes(*Om.unbind(0)))
+    g = se3.assemble_planes(R, d).reshape(poly.shape + (4, 4))
     return g if g0 is None else g0 @ g

@@ -21,9 +21,11 @@ def test_bench_runs_on_a_tiny_checkpoint(tmp_path):
                          "--n-ref", "0", "--threads", "1", "--out", str(tmp_path)])
     assert bench.run(args) == 0
     res = json.loads((tmp_path / "generator.json").read_text())
-    for key in ("batch_plan_integrate_ms", "single_plan_ms", "batch_refine_extra_ms", "refine_iterations_max",
+    for key in ("batch_plan_integrate_ms", "single_plan_ms", "batch_refine_extra_ms", "batch_refine_tol1e-6_extra_ms",
+                "refine_iterations_max",
                 "batch_energy_refine_extra_ms", "single_energy_refine_extra_ms"):
         assert key in res and res[key] == res[key]  # present, not NaN
     assert res["refined_pose_error_max"] <= 1e-10 and res["energy_refined_pose_error_max"] <= 1e-10
     assert res["energy_energy_refined_mean"] <= res["energy_pose_refined_mean"] and res["energy_ratio_median"] <= 1
+    assert isinstance(res["allocator_tuned"], bool)
     assert (tmp_path / "generator.md").read_text().startswith("# Generator speed")

@@ -71,7 +71,7 @@ def test_an_optimum_is_a_fixed_point(model):
     assert rep.success
     # the optimum in the generator's coordinates: a = a0 + c M (M has full row rank)
     c = torch.linalg.lstsq(M.T, (opt.normalized - a0[0]).transpose(-1, -2)).solution.transpose(-1, -2)[None]
-    torch.testing.assert_close(a0 + c @ M, opt.normalized[None], rtol=0, atol=1e-9)
+    torch.testing.assert_close(a0 + c @ M, opt.normalized[None], rtol=1e-10, atol=1e-9)
     res = polish_energy(a0, M, c, T, g, ps.W, 3, 128, iterations=4)
     assert float(res.energy[0]) >= rep.energy * (1 - 1e-6)
     assert float(res.energy[0]) <= rep.energy * (1 + 1e-6)

@@ -53,3 +53,20 @@ def test_horner_equals_evaluate(kind, dtype):
     x = t.clone().requires_grad_(True)
     (g,) = torch.autograd.grad(_series.horner(kind, x).sum(), x)
     assert bool(torch.isfinite(g).all())
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("kind", ["sinc", "cosc", "sinc3"])
+def test_horner_shortcut_below_the_switch_point(kind, dtype):
+    """Where every t is below the switch point (the integrators' small steps) horner skips the
+    closed form: the same values as on a mixed input, and under autograd and vmap the same too."""
+    t_s = _series.SWITCH[kind][dtype][0]
+    small = torch.linspace(0.0, 0.99 * t_s, 50, dtype=dtype)
+    mixed = torch.cat((small, torch.tensor([2.0 * t_s, 5.0], dtype=dtype)))
+    torch.testing.assert_close(_series.horner(kind, small), _series.horner(kind, mixed)[:50], rtol=0, atol=0)
+    x, y = small.clone().requires_grad_(True), mixed.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(_series.horner(kind, x).sum(), x)
+    (g_mixed,) = torch.autograd.grad(_series.horner(kind, y).sum(), y)
+    torch.testing.assert_close(g, g_mixed[:50], rtol=0, atol=0)
+    batched = torch.func.vmap(lambda v: _series.horner(kind, v))(mixed.reshape(2, 26))
+    torch.testing.assert_close(batched.reshape(-1), _series.horner(kind, mixed), rtol=0, atol=0)

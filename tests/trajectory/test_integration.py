@@ -84,3 +84,35 @@ def test_end_pose_gradients(gen):
     T = torch.tensor([0.9, 1.5], dtype=F64, requires_grad=True)
     f = lambda a, T: TwistPolynomial.from_normalized(a, T).end_pose(6)
     assert torch.autograd.gradcheck(f, (a, T))
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 5, 16, 17, 64])
+def test_chunked_pose_scan_equals_the_sequential_product(gen, n):
+    """poses() multiplies the steps in ~sqrt(N) chunks; every grid pose equals the plain
+    left-to-right product of the step exponentials, from I and from a batch of starts g0."""
+    poly = _poly(gen)
+    steps = se3.exp(poly.increments(n))  # (3, n, 4, 4)
+    g0 = se3.exp(torch.randn(3, 6, generator=gen, dtype=F64))
+    for start in (None, g0):
+        loop = [torch.eye(4, dtype=F64).expand(3, 4, 4) if start is None else start]
+        for k in range(n):
+            loop.append(loop[-1] @ steps[:, k])
+        want = torch.stack(loop, 1)
+        torch.testing.assert_close(poly.poses(n, g0=start), want, rtol=1e-13, atol=1e-13)
+        torch.testing.assert_close(poly.end_pose(n, g0=start), want[:, -1], rtol=1e-13, atol=1e-13)
+
+
+def test_a_curve_with_only_a_twist_method_integrates_like_the_polynomial(gen):
+    """The integrators accept any curve with ``twist(tau=...)``, ``T``, ``shape``, ``dtype``
+    (the PINN baseline's network curve): the same increments as the polynomial itself."""
+    poly = _poly(gen, (1,))[0]
+
+    class Curve:
+        T, shape, dtype = poly.T, poly.shape, poly.dtype
+
+        def twist(self, tau):
+            return poly.twist(tau=tau)
+
+    for method in ("euler", "magnus4"):
+        torch.testing.assert_close(integrate.increments(Curve(), 9, method), poly.increments(9, method),
+                                   rtol=1e-13, atol=1e-13)
