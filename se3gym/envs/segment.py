@@ -13,7 +13,6 @@ feasibility terms of the plan.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np

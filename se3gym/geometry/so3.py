@@ -11,7 +11,6 @@ from torch import Tensor
 
 from se3gym._checks import check_tensor
 from se3gym.geometry import _series
-from se3gym.geometry.lie import _skew
 
 # Tolerance of `is_rotation` / `check_rotation` on max |R^T R - I| and on det: loose enough for
 # products of many float32 exponentials, tight enough to catch a wrong matrix.

@@ -17,7 +17,6 @@ from torch import Tensor
 
 from se3gym._checks import check_tensor
 from se3gym.geometry import se3
-from se3gym.geometry.lie import bracket
 
 METHODS = ("magnus4", "euler")
 

@@ -1,5 +1,4 @@
 """Stage-1 data: flat-output sampling, SE(3) boundary reconstruction, feasibility, phases."""
-import math
 
 import numpy as np
 import pytest

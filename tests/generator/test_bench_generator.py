@@ -1,7 +1,6 @@
 import argparse
 import json
 
-import torch
 
 from se3gym.bench import generator as bench
 from se3gym.generator.train import RunConfig, train

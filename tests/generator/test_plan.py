@@ -4,7 +4,6 @@ import pytest
 import torch
 
 from se3gym.generator import OutOfDistributionWarning
-from se3gym.geometry import metrics
 from se3gym.trajectory import Boundary
 
 from _gen_helpers import problems, tiny_model

@@ -1,11 +1,10 @@
 """Coefficient completion, Boundary validation, duration map, pose error."""
-import math
 
 import pytest
 import torch
 
 from se3gym.geometry import metrics, se3
-from se3gym.trajectory import Boundary, TwistPolynomial, complete, complete_coefficients, duration, n_free, pose_error
+from se3gym.trajectory import Boundary, complete, duration, n_free, pose_error
 
 F64 = torch.float64
 
