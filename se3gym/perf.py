@@ -2,10 +2,10 @@
 
 Batched planning allocates and frees many tensors of 0.1-10 MB per call. glibc's ``malloc`` serves
 such blocks with fresh ``mmap`` pages and returns them to the OS on ``free`` (its dynamic thresholds
-adapt only partly), so every call pays page faults on memory it has just released:
-``se3gym bench generator`` measured batch-512 planning 30 ms with the default allocator and 21 ms
-with :func:`tune_allocator` (``docs/results/generator.md``). PyTorch's CPU performance guide makes
-the same point and suggests jemalloc or tcmalloc; this is the dependency-free version.
+adapt only partly), so a call pays page faults on memory it has just released. The float64 pose
+refinement feels it most (``assets/MODEL.md``, "Speed", gives the measured difference). PyTorch's CPU
+performance guide makes the same point and suggests jemalloc or tcmalloc; this is the
+dependency-free version.
 
 The ``se3gym`` command calls :func:`tune_allocator` at start (``SE3GYM_TUNE_ALLOCATOR=0`` turns it
 off); a library user calls it once in their own process if they want the same speed.
