@@ -34,7 +34,6 @@ from se3gym.generator.data import FAMILIES, PHASES, DataConfig, ProblemSet, samp
 from se3gym.generator.losses import LossConfig, Multipliers, loss_terms, total_loss
 from se3gym.generator.model import Generator, GeneratorConfig, features
 
-_BOUNDARY_FIELDS = ("g0", "gT", "xi0", "xiT", "dxi0", "dxiT")
 DEFAULT_CURRICULUM = ((1, 1, 0.06), (2, 1, 0.06), (2, 2, 0.08), (3, 2, 0.1), (4, 2, 0.1), (4, 3, 0.1),
                       (5, 3, 0.5))
 
@@ -66,10 +65,6 @@ class TrainConfig:
             standardization and training range, and its final augmented-Lagrangian multipliers
             (``meta["metrics"]["lambda_*"]``) — continued training of a pretrained model on a new
             schedule. Its config must equal ``[generator]``.
-        distill: a distillation targets file (:mod:`se3gym.generator.distill`; "" for none): each
-            step adds ``distill_batch`` of its problems to the batch and the distillation loss,
-            weighted ``distill_weight``, on them.
-        distill_batch, distill_weight: see ``distill``.
     """
 
     steps: int = 2000
@@ -93,9 +88,6 @@ class TrainConfig:
     progress: bool = True
     dtype: str = "float32"
     init: str = ""
-    distill: str = ""
-    distill_batch: int = 128
-    distill_weight: float = 1.0
 
     def __post_init__(self) -> None:
         cur = tuple(tuple(c) for c in self.curriculum)
@@ -106,9 +98,7 @@ class TrainConfig:
                                  f"1 <= phases <= {len(PHASES)}, fraction > 0")
         if abs(sum(c[2] for c in cur) - 1.0) > 1e-6:
             raise ValueError(f"curriculum fractions must sum to 1, got {sum(c[2] for c in cur)}")
-        if not (self.distill_weight >= 0 and math.isfinite(self.distill_weight)):
-            raise ValueError(f"distill_weight must be finite and >= 0, got {self.distill_weight!r}")
-        for name in ("steps", "batch", "eval_every", "eval_per_cell", "threads", "stats_problems", "distill_batch"):
+        for name in ("steps", "batch", "eval_every", "eval_per_cell", "threads", "stats_problems"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be an int >= 1, got {getattr(self, name)!r}")
         if self.dtype not in ("float32", "float64"):
@@ -283,12 +273,6 @@ def train(run: RunConfig, resume: bool = True, log=print) -> tuple[dict, Generat
             log(f"resumed from {last} at step {step0}")
     model = torch.nn.parallel.DistributedDataParallel(gen) if world > 1 else gen
     meta = {"data": data_version(run.data, tc.dtype), "run": run.to_dict(), "world_size": world}
-    targets = None
-    if tc.distill:
-        from se3gym.generator.distill import TargetSet
-
-        targets = TargetSet(tc.distill)
-        meta["distill"] = targets.meta
 
     def snapshot(step: int, elapsed: float) -> None:
         if rank != 0:
@@ -308,29 +292,14 @@ def train(run: RunConfig, resume: bool = True, log=print) -> tuple[dict, Generat
         nf, nph = stage_at(tc, step)
         cells = [(f, p) for f in FAMILIES[:nf] for p in PHASES[:nph]]
         ps = draw(cells, per_rank, run.data, _seed(tc.seed, step, rank), dtype)
-        bd, W = ps.boundary(), ps.W
-        if targets is not None:  # the distillation problems join the batch
-            g = torch.Generator().manual_seed(_seed(tc.seed, "distill", step, rank))
-            idx = torch.randint(len(targets), (tc.distill_batch,), generator=g)
-            bd_d, W_d, c_star, tau_star = targets.batch(idx, dtype)
-            bd = type(bd)(*(torch.cat((getattr(bd, k), getattr(bd_d, k))) for k in _BOUNDARY_FIELDS))
-            W = torch.cat((W, W_d))
+        bd = ps.boundary()
         for grp in opt.param_groups:
             grp["lr"] = lr_at(tc, step)
-        plan, raw = model(bd, W)
+        plan, _ = model(bd, ps.W)
         with_el = step % lc.el_every == 0
-        terms = loss_terms(plan, bd, W, lc, run.generator.limits, run.generator.s, run.generator.variant,
+        terms = loss_terms(plan, bd, ps.W, lc, run.generator.limits, run.generator.s, run.generator.variant,
                            with_el=with_el)
         loss, means = total_loss(terms, lc, mult, el_factor=float(lc.el_every))
-        if targets is not None:
-            from se3gym.generator.distill import distill_loss, target_coefficients
-
-            n = len(ps)
-            a_star = target_coefficients(gen, bd_d, c_star, tau_star, raw["log_g"][n:])
-            d = distill_loss(plan.normalized[n:], raw["tau"][n:], a_star, tau_star, W_d).mean()
-            loss = loss + tc.distill_weight * d
-            means["distill"] = float(d.detach())
-            means["loss"] = float(loss.detach())
         opt.zero_grad(set_to_none=True)
         if not math.isfinite(means["loss"]):
             raise FloatingPointError(f"non-finite loss at step {step}: {means}")
