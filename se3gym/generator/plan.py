@@ -279,7 +279,8 @@ def _refine(gen, out: dict, bd: Boundary, W: Tensor, tol: float, max_iter: int, 
         e0 = pose_error(TwistPolynomial.from_normalized(a0 + c64 @ M, T64).end_pose(gen.cfg.n_steps), g_rel, W64)
         pol = polish_energy(a0, M, c64, T64, g_rel, W64, gen.cfg.s, gen.cfg.n_steps, iterations=polish_iterations,
                             a0_of_T=a0_of if free_T else None, alpha_t=alpha_t,
-                            T_bounds=(T_EPS, gen.cfg.limits.T_max), rtol=POLISH_RTOL)
+                            T_bounds=(T_EPS, gen.cfg.limits.T_max), rtol=POLISH_RTOL,
+                            limits=gen.cfg.limits)
         c64 = pol.c
         if free_T:
             T64 = pol.T

@@ -38,6 +38,8 @@ from se3gym.trajectory.jets import gauss_legendre
 
 
 MU_MIN, MU_MAX = 1e-12, 1e6  # range of the relative Levenberg-Marquardt damping
+DYN_WEIGHT = 10.0  # weight of the dynamic-limit excess c_dyn, relative to the start's objective
+DYN_POINTS = 100  # collocation points t_k = k T / M of the limits (the reference optimizer's grid)
 MU_CONVERGED = 1e-4  # a step with at most this damping is a Gauss-Newton step (convergence test)
 E_OK = 1e-2  # pose error |r|_W^2 an iterate may have and still be returned (the pose refinement after
 # the polish converges from the network's own errors, which reach ~0.3)
@@ -49,8 +51,9 @@ class PolishResult:
 
     Attributes:
         c: (B, 6, n_c) polished coefficients (float64).
-        energy: (B,) ``J_s`` at ``c`` (plus ``alpha_t T`` when T is free).
-        initial_energy: (B,) ``J_s`` at the start.
+        energy: (B,) ``J_s`` at ``c`` (plus ``alpha_t T`` when T is free, plus the weighted limit
+            excess with ``limits``): the polished objective.
+        initial_energy: (B,) the same at the start.
         iterations: (B,) int64 accepted steps per problem (the result is the accepted iterate of
             lowest objective whose pose error stays within max(10x the start's, E_OK), or the start).
         T: (B,) durations [s] after the polish (the given ones when T is fixed).
@@ -61,6 +64,64 @@ class PolishResult:
     initial_energy: Tensor
     iterations: Tensor
     T: Tensor | None = None
+
+
+class DynPenalty:
+    """The dynamic-limit excess as least-squares residuals: ``sqrt(w / M) relu(|x| / bound - 1)``
+    for ``x`` the angular and linear parts of ``xi^(i)(t_k)``, i = 0..s-2, at ``t_k = k T / M``;
+    their squares sum to ``w c_dyn`` (``Limits.violation``). ``w`` (b,) is a per-problem weight.
+
+    Args:
+        limits: :class:`~se3gym.solvers.report.Limits`.
+        s: order of the energy; n1: coefficients per twist component (degree + 1); M: points.
+    """
+
+    def __init__(self, limits, s: int, n1: int, M: int = DYN_POINTS, dtype: torch.dtype = torch.float64):
+        self.orders = list(range(min(s - 1, 2)))
+        tau = torch.arange(1, M + 1, dtype=dtype) / M
+        k = torch.arange(n1, dtype=dtype)
+        self.P = []  # (M, n+1): d^i/dtau^i of tau^j
+        for i in self.orders:
+            falling = torch.ones(n1, dtype=dtype)
+            for m in range(i):
+                falling = falling * (k - m)
+            self.P.append(torch.where(k >= i, tau[:, None] ** (k - i).clamp_min(0), torch.zeros(())) * falling)
+        self.bounds = torch.tensor([limits.bounds(i) for i in self.orders], dtype=dtype)  # (orders, 2)
+        self.M = M
+
+    def _rates(self, a: Tensor, T: Tensor):
+        for n, i in enumerate(self.orders):
+            x = torch.einsum("kj,bcj->bkc", self.P[n], a) / T[:, None, None] ** i  # (b, M, 6)
+            yield n, i, x
+
+    def residuals(self, a: Tensor, T: Tensor, w: Tensor) -> Tensor:
+        """(b, M * orders * 2) residuals of normalised coefficients ``a`` (b, 6, n+1)."""
+        out = []
+        for n, _, x in self._rates(a, T):
+            r = torch.stack((x[..., :3].norm(dim=-1), x[..., 3:].norm(dim=-1)), -1) / self.bounds[n]
+            out.append(torch.relu(r - 1.0))  # (b, M, 2)
+        return torch.cat(out, 1).flatten(1) * (w / self.M).sqrt()[:, None]
+
+    def jacobian(self, a: Tensor, T: Tensor, w: Tensor, Mc: Tensor) -> tuple[Tensor, Tensor]:
+        """Residuals and their Jacobian (b, rows, 6 n_c) in the head output ``c`` (``a = a0 + c Mc``)."""
+        R, J = [], []
+        for n, i, x in self._rates(a, T):
+            rows = []
+            for part, bound in ((slice(0, 3), self.bounds[n, 0]), (slice(3, 6), self.bounds[n, 1])):
+                xp = x[..., part]
+                norm = xp.norm(dim=-1)  # (b, M)
+                r = torch.relu(norm / bound - 1.0)
+                u = torch.zeros_like(x)
+                u[..., part] = torch.where((r > 0)[..., None], xp / norm.clamp_min(1e-300)[..., None] / bound, 0.0)
+                R.append(r)
+                rows.append(u)  # (b, M, 6) d r / d x
+            Phi = (self.P[n] @ Mc.T) / T[:, None, None] ** i  # (b, M, n_c): d x_comp / d c_comp,n
+            U = torch.stack(rows, 2)  # (b, M, 2, 6)
+            J.append((U[..., None] * Phi[:, :, None, None, :]).flatten(-2))  # (b, M, 2, 6 n_c)
+        scale = (w / self.M).sqrt()
+        R = torch.cat([torch.stack(R[2 * q:2 * q + 2], -1) for q in range(len(self.orders))], 1).flatten(1)
+        J = torch.cat(J, 1).flatten(1, 2)
+        return R * scale[:, None], J * scale[:, None, None]
 
 
 def _residuals(a: Tensor, T: Tensor, L: Tensor, s: int, nodes: Tensor, sw: Tensor) -> Tensor:
@@ -138,7 +199,8 @@ def residual_jacobian(a: Tensor, T: Tensor, L: Tensor, s: int, M: Tensor, nodes:
 def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor, W: Tensor, s: int,
                   n_steps: int, *, iterations: int = 4, mu0: float = 1e-6, a0_of_T=None,
                   alpha_t: float = 0.0, T_bounds: tuple[float, float] = (T_EPS, T_MAX),
-                  rtol: float = 0.0) -> PolishResult:
+                  rtol: float = 0.0, limits=None, dyn_weight: float = DYN_WEIGHT,
+                  dyn_points: int = DYN_POINTS) -> PolishResult:
     """Batched constrained Gauss-Newton on ``J_s`` with the terminal pose held (module docstring).
 
     Args:
@@ -162,6 +224,9 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
             the pose constraint lowers its merit by less than ``rtol`` relative, or once no step is
             accepted at the largest damping; the others go on (only the active problems are
             computed). 0: every problem runs ``iterations`` steps unless stuck.
+        limits: dynamic limits (:class:`~se3gym.solvers.report.Limits`) to respect, as the penalty
+            ``dyn_weight * o_0 * c_dyn`` on ``dyn_points`` points (:class:`DynPenalty`; ``o_0`` the
+            start's objective, so the weight is relative); None: no limits.
 
     Returns:
         :class:`PolishResult` (the pose is *not* yet refined to tolerance: run ``gauss_newton``).
@@ -188,14 +253,26 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     def pose_res(c: Tensor, Tv: Tensor, idx: Tensor) -> Tensor:
         return pose_jacobian(base(Tv, idx) + c @ M, Tv, g_inv[idx], n_steps, M, with_jacobian=False)[0]
 
+    dyn, w_dyn = None, None
+
+    def res_all(a: Tensor, Tv: Tensor, idx: Tensor) -> Tensor:
+        """Energy residuals, then the limit excess (with limits)."""
+        R = _residuals(a, Tv, L[idx], s, nodes, sw)
+        return R if dyn is None else torch.cat((R, dyn.residuals(a, Tv, w_dyn[idx])), -1)
+
     def merit(c: Tensor, Tv: Tensor, rho: Tensor, idx: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """(merit, objective, |r|_W^2) of the problems ``idx``."""
-        J = _residuals(base(Tv, idx) + c @ M, Tv, L[idx], s, nodes, sw).square().sum(-1) + alpha_t * Tv * free_T
+        J = res_all(base(Tv, idx) + c @ M, Tv, idx).square().sum(-1) + alpha_t * Tv * free_T
         r = pose_res(c, Tv, idx)
         e = (r * (W[idx] @ r.unsqueeze(-1)).squeeze(-1)).sum(-1).clamp_min(0)
         return J + rho * e.sqrt(), J, e
 
     c, T = c0.clone(), T.clone()
+    if limits is not None:  # the penalty weight, relative to the start's objective
+        if not (dyn_weight > 0 and math.isfinite(dyn_weight)) or int(dyn_points) < 1:
+            raise ValueError(f"dyn_weight must be > 0 and dyn_points >= 1, got {dyn_weight!r}, {dyn_points!r}")
+        _, o0, _ = merit(c, T, torch.zeros(B, dtype=f64), everyone)
+        dyn, w_dyn = DynPenalty(limits, s, M.shape[1], int(dyn_points)), dyn_weight * o0.clamp_min(1e-12)
     _, J0, e0 = merit(c, T, torch.zeros(B, dtype=f64), everyone)
     J, e = J0.clone(), e0.clone()  # objective and pose error of the current iterate
     # the best iterate near the pose constraint (the exact-penalty weight is only estimated from the
@@ -214,11 +291,13 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
         ci, Ti, mui = c[idx], T[idx], mu[idx]
         a = base(Ti, idx) + ci @ M
         R0, JR = residual_jacobian(a, Ti, L[idx], s, M, nodes, sw, gamma[idx])  # (b, m), (b, m, nv)
+        if dyn is not None:
+            Rd, Jd = dyn.jacobian(a, Ti, w_dyn[idx], M)
+            R0, JR = torch.cat((R0, Rd), 1), torch.cat((JR, Jd), 1)
         r, Jp = pose_jacobian(a, Ti, g_inv[idx], n_steps, M, grid=grid)  # (b, 6), (b, 6, nv)
         if free_T:  # log T column by central differences; the time term as one more residual
             Tp, Tm = Ti * math.exp(h_t), Ti * math.exp(-h_t)
-            dR = (_residuals(base(Tp, idx) + ci @ M, Tp, L[idx], s, nodes, sw)
-                  - _residuals(base(Tm, idx) + ci @ M, Tm, L[idx], s, nodes, sw)) / (2 * h_t)
+            dR = (res_all(base(Tp, idx) + ci @ M, Tp, idx) - res_all(base(Tm, idx) + ci @ M, Tm, idx)) / (2 * h_t)
             dr = (pose_res(ci, Tp, idx) - pose_res(ci, Tm, idx)) / (2 * h_t)
             rt = (alpha_t * Ti).sqrt()
             JR = torch.cat((torch.cat((JR, dR[..., None]), -1),

@@ -205,3 +205,59 @@ def test_optimal_refinement_of_the_shipped_model_reaches_the_optimizer():
     ref, rep = optimize(bd[0], W[0], 3, None, gen.cfg.limits, degree=12, max_iter=1000)
     assert rep.success
     assert ours <= 1.2 * (rep.energy + 50.0 * float(ref.T))
+
+
+def test_the_limit_penalty_is_the_violation_and_its_jacobian_is_exact():
+    """DynPenalty's squared residuals sum to w * Limits.violation on its grid, and its Jacobian in
+    the head output is autograd's (where a bound is exceeded and where not)."""
+    from se3gym.generator.polish import DynPenalty
+    from se3gym.solvers.report import Limits
+
+    g = torch.Generator().manual_seed(5)
+    lim, b, n1, nc = Limits(), 4, 13, 9
+    a0 = 3.0 * torch.randn(b, 6, n1, generator=g, dtype=F64)
+    Mc = torch.randn(nc, n1, generator=g, dtype=F64)
+    c = torch.randn(b, 6, nc, generator=g, dtype=F64)
+    T = 1.0 + torch.rand(b, generator=g, dtype=F64)
+    w = 0.5 + torch.rand(b, generator=g, dtype=F64)
+    pen = DynPenalty(lim, 3, n1, 100)
+    a = a0 + c @ Mc
+    R = pen.residuals(a, T, w)
+    tau = torch.arange(1, 101, dtype=F64) / 100
+    poly = TwistPolynomial.from_normalized(a, T)
+    viol = lim.violation([poly.twist(tau=tau, order=i) for i in range(2)])
+    assert float(viol.min()) > 0 and bool((R == 0).any())  # both sides of the kink are exercised
+    torch.testing.assert_close(R.square().sum(-1), w * viol, rtol=1e-12, atol=0)
+    R2, J = pen.jacobian(a, T, w, Mc)
+    torch.testing.assert_close(R2, R, rtol=0, atol=0)
+    Ja = torch.func.jacrev(lambda x: pen.residuals(a0 + x @ Mc, T, w))(c)  # (b, rows, b, 6, nc)
+    Ja = torch.stack([Ja[i, :, i] for i in range(b)]).flatten(-2)
+    torch.testing.assert_close(J, Ja, rtol=1e-12, atol=1e-14)
+
+
+def test_refined_plans_respect_the_dynamic_limits():
+    """refine="optimal" and "energy" keep the generator's dynamic limits (the penalty of the polish):
+    on WCB benchmark problems where the unconstrained polish exceeds them, the refined plans stay
+    within them to ~1e-4 (the reference optimizer's own grid, 100 points) at a small cost."""
+    from se3gym.bench.methods import benchmark_problems
+    from se3gym.generator import Generator
+
+    gen = Generator.pretrained()
+    ps = benchmark_problems("WCB", 30, 0)[:10]
+    bd, W = ps.boundary(), ps.W
+    tau = torch.arange(1, 101, dtype=F64) / 100
+    lim = gen.cfg.limits
+    for mode in ("optimal", "energy"):
+        free, info = gen.plan(bd, W, refine=mode, warn=False, return_info=True)
+        assert bool(info.converged.all())
+        viol = lim.violation([free.twist(tau=tau, order=i) for i in range(2)])
+        assert float(viol.mean()) <= 1e-4, (mode, viol)
+        with torch.no_grad():
+            a0, M, c, T, g = _setup64(gen, gen.raw(bd, W), bd)
+        raw = TwistPolynomial.from_normalized(a0 + c @ M, T)
+        raw_viol = lim.violation([raw.twist(tau=tau, order=i) for i in range(2)])
+        assert float(viol.mean()) <= float(raw_viol.mean()) + 1e-4
+    # without the penalty the same polish leaves them: the test would notice its loss
+    pol = polish_energy(a0, M, c, T, g, W, 3, 64, iterations=60, rtol=1e-4)
+    loose = TwistPolynomial.from_normalized(a0 + pol.c @ M, T)
+    assert float(lim.violation([loose.twist(tau=tau, order=i) for i in range(2)]).mean()) > 1e-3
