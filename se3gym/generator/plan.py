@@ -11,7 +11,10 @@
    ``refine="energy"`` :func:`se3gym.generator.polish.polish_energy` first lowers the energy
    ``J_s`` at the network's duration with the pose held (``polish_iterations`` constrained
    Gauss-Newton steps), then the pose is refined as before; ``refine="optimal"`` also moves the
-   duration, minimising ``J_s + alpha_t T`` (the reference optimizer's objective);
+   duration, minimising ``J_s + alpha_t T`` (the reference optimizer's objective); both keep the
+   generator's dynamic limits (``cfg.limits``) through a penalty on their excess
+   (:class:`se3gym.generator.polish.DynPenalty`, the optimizer's 100-point grid), in a second polish
+   phase that starts from the unconstrained one's result;
 4. returns the :class:`~se3gym.trajectory.TwistPolynomial` (plans start at I: left invariance),
    and with ``return_info=True`` also a :class:`PlanInfo`.
 
@@ -147,8 +150,9 @@ def plan(gen, boundary: Boundary, W: Tensor, refine: bool | str = False, return_
         max_iter: refinement iteration limit.
         warn: emit an :class:`OutOfDistributionWarning` when a problem is flagged.
         jacobian: refinement Jacobian, ``"linearized"`` (fast) or ``"autograd"`` (exact, slow).
-        polish_iterations: constrained Gauss-Newton steps of ``refine="energy"|"optimal"``
-            (default :data:`POLISH_ITERATIONS`).
+        polish_iterations: constrained Gauss-Newton steps of ``refine="energy"|"optimal"``, in
+            each of its two phases (without, then with the limit penalty; default
+            :data:`POLISH_ITERATIONS`).
         alpha_t: time weight of ``refine="optimal"`` [energy units / s] (the reference optimizer's).
 
     Returns:
@@ -277,14 +281,17 @@ def _refine(gen, out: dict, bd: Boundary, W: Tensor, tol: float, max_iter: int, 
         from se3gym.generator.polish import polish_energy
 
         e0 = pose_error(TwistPolynomial.from_normalized(a0 + c64 @ M, T64).end_pose(gen.cfg.n_steps), g_rel, W64)
-        pol = polish_energy(a0, M, c64, T64, g_rel, W64, gen.cfg.s, gen.cfg.n_steps, iterations=polish_iterations,
-                            a0_of_T=a0_of if free_T else None, alpha_t=alpha_t,
-                            T_bounds=(T_EPS, gen.cfg.limits.T_max), rtol=POLISH_RTOL,
-                            limits=gen.cfg.limits)
-        c64 = pol.c
-        if free_T:
-            T64 = pol.T
-            a0 = getattr(a0_of, "exact", a0_of)(T64)  # the boundary data exact again
+        # two phases: the unconstrained optimum first, then from there with the limit penalty (started
+        # at the network's plan, the penalised iteration stalled further from the optimum: on the WCB
+        # benchmark problems 1.13x against 1.08x the optimizer's objective, batched)
+        for limits in (None, gen.cfg.limits):
+            pol = polish_energy(a0, M, c64, T64, g_rel, W64, gen.cfg.s, gen.cfg.n_steps,
+                                iterations=polish_iterations, a0_of_T=a0_of if free_T else None, alpha_t=alpha_t,
+                                T_bounds=(T_EPS, gen.cfg.limits.T_max), rtol=POLISH_RTOL, limits=limits)
+            c64 = pol.c
+            if free_T:
+                T64 = pol.T
+                a0 = getattr(a0_of, "exact", a0_of)(T64)  # the boundary data exact again
     res = gauss_newton(a0, M, c64, T64, g_rel, W64, gen.cfg.n_steps, tol=tol, max_iter=max_iter, jacobian=jacobian)
     if e0 is not None:
         res.initial_error = e0  # the network's own pose error, before the polish moved it

@@ -21,7 +21,12 @@ effect). A step is kept where the merit ``J + rho |r|_W`` decreases (``rho`` abo
 otherwise ``mu`` grows 10x for that problem. After the iterations
 :func:`se3gym.generator.refine.gauss_newton` (minimum-norm steps, so the energy barely moves)
 drives the pose error to the tolerance. Float64 throughout; T is held unless ``a0_of_T`` makes it
-a variable (:func:`polish_energy`).
+a variable (:func:`polish_energy`). With ``limits`` the dynamic-limit excess joins the sum of squares
+(:class:`DynPenalty`: ``relu(|xi^(i)_part| / bound - 1)`` at the optimizer's collocation points,
+weighted :data:`DYN_WEIGHT` times the start's objective), so the refined plans stay within the
+limits (``c_dyn`` ~1e-5 on the benchmark) where the unconstrained polish exceeded them (0.07 on WCB)
+at some cost in objective (a penalty, not the optimizer's exact constraint: stiffer weights kept the
+plans even closer to the limits but stalled the iteration further from the optimum).
 """
 from __future__ import annotations
 
