@@ -24,8 +24,8 @@ drives the pose error to the tolerance. Float64 throughout; T is held unless ``a
 a variable (:func:`polish_energy`). With ``limits`` the dynamic-limit excess joins the sum of squares
 (:class:`DynPenalty`: ``relu(|xi^(i)_part| / bound - 1)`` at the optimizer's collocation points,
 weighted :data:`DYN_WEIGHT` times the start's objective), so the refined plans stay within the
-limits (``c_dyn`` ~1e-5 on the benchmark) where the unconstrained polish exceeded them (0.07 on WCB)
-at some cost in objective (a penalty, not the optimizer's exact constraint: stiffer weights kept the
+limits (mean ``c_dyn`` 1e-4 to 1e-3 on the benchmark) where the unconstrained polish exceeded them
+(0.015 to 0.07) at some cost in objective (a penalty, not the optimizer's exact constraint: stiffer weights kept the
 plans even closer to the limits but stalled the iteration further from the optimum).
 """
 from __future__ import annotations
