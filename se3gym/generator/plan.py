@@ -220,11 +220,21 @@ def _completion64(gen, out: dict, bd: Boundary, fit_T: bool = False):
 
     a0_of = _laurent_in_T(a0_exact, T64, gen.cfg.s, gen.cfg.limits.T_max) if fit_T else a0_exact
     a0 = a0_exact(T64)
-    n_c = c64.shape[-1]
-    probe = torch.zeros(n_c, 6, n_c, dtype=f64)
-    probe[:, 0, :] = torch.eye(n_c, dtype=f64)
-    M = gen.coefficients(probe, bd64[:1], T64[:1].expand(n_c), log_g64[:1])[:, 0, :] - a0[:1, 0, :]
-    return a0, a0_of, M, c64, T64, g_rel
+    return a0, a0_of, coefficient_map(gen, bd64, T64, log_g64, a0), c64, T64, g_rel
+
+
+def coefficient_map(gen, bd64: Boundary, T64: Tensor, log_g64: Tensor, a0: Tensor) -> Tensor:
+    """The (n_c, n+1) float64 map ``M`` of ``a = a0 + c @ M`` (completion is affine in the head
+    output ``c``, with the same map for every problem): the homogeneous completion map for the
+    hard variant, else probed with unit vectors on the first problem."""
+    from se3gym.generator.prior import homogeneous
+
+    if gen.cfg.variant == "hard":
+        return homogeneous(gen.cfg.degree, gen.cfg.s, a0).T
+    n_c = gen.net.cfg.n_out
+    probe = torch.zeros(n_c, 6, n_c, dtype=a0.dtype)
+    probe[:, 0, :] = torch.eye(n_c, dtype=a0.dtype)
+    return gen.coefficients(probe, bd64[:1], T64[:1].expand(n_c), log_g64[:1])[:, 0, :] - a0[:1, 0, :]
 
 
 _FIT_T = (0.5, 0.7, 1.0, 1.4, 2.0, 2.8)  # durations [s] at which the Laurent form is fitted

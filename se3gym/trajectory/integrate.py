@@ -99,11 +99,22 @@ def _identity_planes(shape, like: Tensor) -> tuple[Tensor, Tensor]:
     return eye.reshape((3, 3) + (1,) * len(shape)).expand((3, 3) + tuple(shape)), like.new_zeros((3,) + tuple(shape))
 
 
+_SMALL_SCAN = 8192  # steps x problems up to which the doubling scan beats the chunked one (fewer calls)
+
+
 def _scan(R: Tensor, d: Tensor, start: tuple[Tensor, Tensor] | None) -> tuple[Tensor, Tensor]:
     """Inclusive prefix products ``start S_0 S_1 ... S_k`` of step planes R (3, 3, N, B),
-    d (3, N, B): the N steps in ~sqrt(N) chunks, prefixes inside all chunks at once, then the chunk
-    starts, then one product (about 2 sqrt(N) sequential products instead of N)."""
+    d (3, N, B). Large batches: the N steps in ~sqrt(N) chunks, prefixes inside all chunks at once,
+    then the chunk starts, then one product (about 2 sqrt(N) sequential products instead of N).
+    Small ones (per-call overhead dominates): doubling, log2(N) products over all steps."""
     N, B = R.shape[2], R.shape[3]
+    if N * B <= _SMALL_SCAN:
+        o = 1
+        while o < N:  # after this level, entry k holds S_(k-2o+1) ... S_k
+            Rn, dn = _mul(R[:, :, :-o], d[:, :-o], R[:, :, o:], d[:, o:])
+            R, d = torch.cat((R[:, :, :o], Rn), 2), torch.cat((d[:, :o], dn), 1)
+            o *= 2
+        return (R, d) if start is None else _mul(start[0].unsqueeze(2), start[1].unsqueeze(1), R, d)
     c = max(1, math.isqrt(N))
     nC = -(-N // c)
     if nC * c > N:  # pad with identity steps

@@ -111,3 +111,23 @@ def test_propose_rejects_bad_input(model):
         model.propose("not a boundary", ps.W)
     with pytest.raises(ValueError, match="do not broadcast"):
         model.propose(ps.boundary(), ps.W[:1].expand(3, 6, 6))
+
+
+@pytest.mark.parametrize("variant", ["hard", "soft", "start"])
+@pytest.mark.parametrize("prior", [True, False])
+def test_the_coefficient_map_is_the_completions_derivative(variant, prior):
+    """``a = a0 + c @ M``: M (closed form for the hard variant, probed otherwise) reproduces the
+    completed coefficients of random head outputs on every problem of a batch."""
+    from se3gym.generator.plan import coefficient_map
+
+    model = tiny_model(variant=variant, prior=prior)
+    ps = problems("WC", "MM", 3, seed=8)
+    bd = ps.boundary()
+    with torch.no_grad():
+        out = model.raw(bd.to(torch.float32), ps.W.float())
+    T, log_g = out["T"].double(), out["log_g"].double()
+    zeros = torch.zeros(3, 6, model.net.cfg.n_out, dtype=torch.float64)
+    a0 = model.coefficients(zeros, bd, T, log_g)
+    M = coefficient_map(model, bd, T, log_g, a0)
+    c = torch.randn(3, 6, model.net.cfg.n_out, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    torch.testing.assert_close(a0 + c @ M, model.coefficients(c, bd, T, log_g), rtol=1e-12, atol=1e-10)

@@ -86,15 +86,21 @@ def test_end_pose_gradients(gen):
     assert torch.autograd.gradcheck(f, (a, T))
 
 
+@pytest.mark.parametrize("batch", [3, 200])
 @pytest.mark.parametrize("n", [1, 2, 3, 5, 16, 17, 64])
-def test_chunked_pose_scan_equals_the_sequential_product(gen, n):
-    """poses() multiplies the steps in ~sqrt(N) chunks; every grid pose equals the plain
-    left-to-right product of the step exponentials, from I and from a batch of starts g0."""
-    poly = _poly(gen)
-    steps = se3.exp(poly.increments(n))  # (3, n, 4, 4)
-    g0 = se3.exp(torch.randn(3, 6, generator=gen, dtype=F64))
+def test_pose_scans_equal_the_sequential_product(gen, n, batch):
+    """poses() multiplies the steps by doubling (small batches) or in ~sqrt(N) chunks (large);
+    every grid pose equals the plain left-to-right product of the step exponentials, from I and
+    from a batch of starts g0."""
+    from se3gym.trajectory.integrate import _SMALL_SCAN
+
+    a = torch.randn(batch, 6, 6, generator=gen, dtype=F64)
+    poly = TwistPolynomial.from_normalized(a, 0.5 + torch.rand(batch, generator=gen, dtype=F64))
+    assert (n * batch > _SMALL_SCAN) == (batch == 200 and n >= 64)  # both paths are exercised
+    steps = se3.exp(poly.increments(n))  # (batch, n, 4, 4)
+    g0 = se3.exp(torch.randn(batch, 6, generator=gen, dtype=F64))
     for start in (None, g0):
-        loop = [torch.eye(4, dtype=F64).expand(3, 4, 4) if start is None else start]
+        loop = [torch.eye(4, dtype=F64).expand(batch, 4, 4) if start is None else start]
         for k in range(n):
             loop.append(loop[-1] @ steps[:, k])
         want = torch.stack(loop, 1)
