@@ -36,7 +36,7 @@ from se3gym.geometry import metrics, se3
 from se3gym.geometry.metrics import check_metric
 from se3gym.generator.refine import gauss_newton
 from se3gym.solvers.report import BOUNDARY_SLACK
-from se3gym.generator.prior import inverse_softplus
+from se3gym.generator.prior import homogeneous, inverse_softplus
 from se3gym.trajectory import T_EPS, Boundary, TwistPolynomial, duration, pose_error
 
 POLISH_ITERATIONS = 60  # most constrained Gauss-Newton steps of refine="energy" | "optimal"
@@ -227,8 +227,6 @@ def coefficient_map(gen, bd64: Boundary, T64: Tensor, log_g64: Tensor, a0: Tenso
     """The (n_c, n+1) float64 map ``M`` of ``a = a0 + c @ M`` (completion is affine in the head
     output ``c``, with the same map for every problem): the homogeneous completion map for the
     hard variant, else probed with unit vectors on the first problem."""
-    from se3gym.generator.prior import homogeneous
-
     if gen.cfg.variant == "hard":
         return homogeneous(gen.cfg.degree, gen.cfg.s, a0).T
     n_c = gen.net.cfg.n_out

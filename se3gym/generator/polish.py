@@ -111,21 +111,21 @@ class DynPenalty:
         """Residuals and their Jacobian (b, rows, 6 n_c) in the head output ``c`` (``a = a0 + c Mc``)."""
         R, J = [], []
         for n, i, x in self._rates(a, T):
-            rows = []
+            rows, rs = [], []
             for part, bound in ((slice(0, 3), self.bounds[n, 0]), (slice(3, 6), self.bounds[n, 1])):
                 xp = x[..., part]
                 norm = xp.norm(dim=-1)  # (b, M)
                 r = torch.relu(norm / bound - 1.0)
                 u = torch.zeros_like(x)
                 u[..., part] = torch.where((r > 0)[..., None], xp / norm.clamp_min(1e-300)[..., None] / bound, 0.0)
-                R.append(r)
+                rs.append(r)
                 rows.append(u)  # (b, M, 6) d r / d x
+            R.append(torch.stack(rs, -1))  # (b, M, 2), the layout of residuals()
             Phi = (self.P[n] @ Mc.T) / T[:, None, None] ** i  # (b, M, n_c): d x_comp / d c_comp,n
             U = torch.stack(rows, 2)  # (b, M, 2, 6)
             J.append((U[..., None] * Phi[:, :, None, None, :]).flatten(-2))  # (b, M, 2, 6 n_c)
         scale = (w / self.M).sqrt()
-        R = torch.cat([torch.stack(R[2 * q:2 * q + 2], -1) for q in range(len(self.orders))], 1).flatten(1)
-        J = torch.cat(J, 1).flatten(1, 2)
+        R, J = torch.cat(R, 1).flatten(1), torch.cat(J, 1).flatten(1, 2)
         return R * scale[:, None], J * scale[:, None, None]
 
 

@@ -85,16 +85,11 @@ def flat_maps(degree: int, s: int) -> tuple[np.ndarray, np.ndarray]:
     return np.array([[float(x) for x in row] for row in L1]), np.array([float(x) for x in h])
 
 
-_FLAT: dict = {}
-
-
+@lru_cache(maxsize=64)
 def _flat_tensors(degree: int, s: int, dtype: torch.dtype, device) -> tuple[Tensor, Tensor]:
     """:func:`flat_maps` as cached tensors."""
-    key = (degree, s, dtype, device)
-    if key not in _FLAT:
-        L1, h = flat_maps(degree, s)
-        _FLAT[key] = torch.as_tensor(L1, dtype=dtype, device=device), torch.as_tensor(h, dtype=dtype, device=device)
-    return _FLAT[key]
+    L1, h = flat_maps(degree, s)
+    return torch.as_tensor(L1, dtype=dtype, device=device), torch.as_tensor(h, dtype=dtype, device=device)
 
 
 def flat_free(boundary: Boundary, T: Tensor, s: int, degree: int, log_g: Tensor | None = None) -> Tensor:
@@ -124,13 +119,12 @@ def flat_free_and_part(boundary: Boundary, T: Tensor, s: int, degree: int,
 
 def homogeneous(degree: int, s: int, like: Tensor) -> Tensor:
     """(n+1, n_f) homogeneous completion map (integer entries) in ``like``'s dtype and device."""
-    key = (degree, s, like.dtype, like.device)
-    if key not in _HOMOGENEOUS:
-        _HOMOGENEOUS[key] = torch.as_tensor(_homogeneous(degree, s), dtype=like.dtype, device=like.device)
-    return _HOMOGENEOUS[key]
+    return _homogeneous_tensor(degree, s, like.dtype, like.device)
 
 
-_HOMOGENEOUS: dict = {}
+@lru_cache(maxsize=64)
+def _homogeneous_tensor(degree: int, s: int, dtype: torch.dtype, device) -> Tensor:
+    return torch.as_tensor(_homogeneous(degree, s), dtype=dtype, device=device)
 
 
 def inverse_softplus(y: Tensor) -> Tensor:

@@ -53,12 +53,7 @@ def exp_planes(wx: Tensor, wy: Tensor, wz: Tensor, vx: Tensor, vy: Tensor, vz: T
 
 def assemble_planes(R: Tensor, d: Tensor) -> Tensor:
     """(*S, 4, 4) poses ``[[R, d], [0, 1]]`` from planes R (3, 3, *S) and d (3, *S)."""
-    S = R.shape[2:]
-    top = torch.cat((R, d.unsqueeze(1)), 1).movedim((0, 1), (-2, -1))  # (*S, 3, 4)
-    key = (R.dtype, R.device)
-    if key not in _BOTTOM:
-        _BOTTOM[key] = torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=R.dtype, device=R.device)
-    return torch.cat((top, _BOTTOM[key].expand(S + (1, 4))), -2)
+    return _assemble(R.movedim((0, 1), (-2, -1)), d.movedim(0, -1))
 
 
 def _exp(xi: Tensor) -> Tensor:

@@ -44,17 +44,12 @@ def _end_inverse(s: int) -> np.ndarray:
     return np.linalg.inv(M)
 
 
-_TABLES: dict = {}
-
-
+@lru_cache(maxsize=64)
 def _tables(n: int, s: int, dtype: torch.dtype, device) -> tuple[Tensor, Tensor]:
     """Cached ``(ff, Minv)``: ff[k, j] = j!/(j-k)! (k = 0..s-2, j = 0..n) and :func:`_end_inverse`."""
-    key = (n, s, dtype, device)
-    if key not in _TABLES:
-        ff = torch.tensor([[float(math.perm(j, k)) for j in range(n + 1)] for k in range(s - 1)], dtype=dtype,
-                          device=device)
-        _TABLES[key] = ff, torch.as_tensor(_end_inverse(s), dtype=dtype, device=device)
-    return _TABLES[key]
+    ff = torch.tensor([[float(math.perm(j, k)) for j in range(n + 1)] for k in range(s - 1)], dtype=dtype,
+                      device=device)
+    return ff, torch.as_tensor(_end_inverse(s), dtype=dtype, device=device)
 
 
 def complete_coefficients(c_free: Tensor, boundary: Boundary, T: Tensor | float, s: int = 3) -> Tensor:

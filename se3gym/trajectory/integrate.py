@@ -11,6 +11,7 @@ Two increments on the uniform grid ``t_k = k h``, ``h = T / n_steps``:
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import torch
 from torch import Tensor
@@ -28,26 +29,17 @@ def _check(n_steps: object, method: object) -> None:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
 
 
-_NODES: dict = {}  # (n+1, n_steps, method, dtype, device) -> powers of the quadrature nodes
-
-
+@lru_cache(maxsize=64)
 def _node_powers(n_coef: int, n_steps: int, method: str, dtype: torch.dtype, device) -> Tensor:
-    """(m N, n+1) powers ``tau^j`` of the nodes, m = 2 Gauss points per step (first points of all
-    steps, then second points) for ``"magnus4"``, m = 1 (left ends) for ``"euler"``."""
-    key = (n_coef, n_steps, method, dtype, device)
-    V = _NODES.get(key)
-    if V is None:
-        k = torch.arange(n_steps, dtype=torch.float64)
-        if method == "euler":
-            tau = k / n_steps
-        else:
-            c = math.sqrt(3.0) / 6.0
-            tau = torch.cat(((k + 0.5 - c) / n_steps, (k + 0.5 + c) / n_steps))
-        V = (tau[:, None] ** torch.arange(n_coef, dtype=torch.float64)).to(dtype=dtype, device=device)
-        if len(_NODES) > 64:
-            _NODES.clear()
-        _NODES[key] = V
-    return V
+    """(m N, n+1) powers ``tau^j`` of the nodes (cached), m = 2 Gauss points per step (first points
+    of all steps, then second points) for ``"magnus4"``, m = 1 (left ends) for ``"euler"``."""
+    k = torch.arange(n_steps, dtype=torch.float64)
+    if method == "euler":
+        tau = k / n_steps
+    else:
+        c = math.sqrt(3.0) / 6.0
+        tau = torch.cat(((k + 0.5 - c) / n_steps, (k + 0.5 + c) / n_steps))
+    return (tau[:, None] ** torch.arange(n_coef, dtype=torch.float64)).to(dtype=dtype, device=device)
 
 
 def _cross0(a: Tensor, b: Tensor) -> Tensor:
@@ -126,19 +118,14 @@ def _scan(R: Tensor, d: Tensor, start: tuple[Tensor, Tensor] | None) -> tuple[Te
         Rj, dj = _mul(Rs[-1], ds[-1], R[:, :, :, j], d[:, :, j])
         Rs.append(Rj)
         ds.append(dj)
-    QR, Qd = [start[0]] if start is not None else [None], [start[1]] if start is not None else [None]
-    for k in range(1, nC):
-        if QR[-1] is None:
-            QR.append(Rs[-1][:, :, k - 1])
-            Qd.append(ds[-1][:, k - 1])
-        else:
-            Rk, dk = _mul(QR[-1], Qd[-1], Rs[-1][:, :, k - 1], ds[-1][:, k - 1])
-            QR.append(Rk)
-            Qd.append(dk)
+    R0, d0 = _identity_planes((B,), R) if start is None else start  # where the first chunk starts
+    QR, Qd = [R0.expand(3, 3, B)], [d0.expand(3, B)]
+    for k in range(1, nC):  # chunk k starts where chunk k-1 ends
+        Rk, dk = _mul(QR[-1], Qd[-1], Rs[-1][:, :, k - 1], ds[-1][:, k - 1])
+        QR.append(Rk)
+        Qd.append(dk)
     PR, Pd = torch.stack(Rs, 3), torch.stack(ds, 2)  # (3, 3, nC, c, B)
-    if start is None:  # the first chunk starts at I
-        QR[0], Qd[0] = _identity_planes((B,), R)
-    QR, Qd = torch.stack([q.expand(3, 3, B) for q in QR], 2), torch.stack([q.expand(3, B) for q in Qd], 1)
+    QR, Qd = torch.stack(QR, 2), torch.stack(Qd, 1)
     R, d = _mul(QR.unsqueeze(3), Qd.unsqueeze(2), PR, Pd)
     return R.flatten(2, 3)[:, :, :N], d.flatten(1, 2)[:, :N]
 
