@@ -19,9 +19,11 @@ that problem); problems stop once ``|r|_W^2 <= tol``. Float64 throughout.
 Jacobian, ``jacobian="linearized"`` (default, cheap): the first variation of ``g_dot = g hat(xi)``
 under ``xi -> xi + dxi`` moves the end pose to ``g_hat_T exp(eta)`` with
 ``eta = int_0^T Ad(g(T)^-1 g(t)) dxi(t) dt``, and ``log(X exp(eta)) = log X + J_r(r)^-1 eta + O(eta^2)``
-with ``J_r(r) = J_l(-r)``. The integral runs by Simpson's rule over the integrator's grid poses, so
-J is exact up to O(h^4): the iteration still converges (each step gains several digits) and costs
-one pose sweep per candidate (whose grid poses give the next Jacobian). ``jacobian="autograd"`` takes the exact Jacobian of the discrete map with
+with ``J_r(r) = J_l(-r)``. The integral runs by Simpson's rule over every k-th of the integrator's
+grid poses (:func:`jacobian_stride`: 16 intervals for 64 steps), so J is exact up to O((k h)^4),
+~3e-4 relative: the iteration still converges (each step gains several digits; the solution is
+the exact discrete map's, whose residual decides) and costs one pose sweep per candidate (whose
+grid poses give the next Jacobian). ``jacobian="autograd"`` takes the exact Jacobian of the discrete map with
 ``torch.func.jacrev`` (slow; tests compare the two).
 """
 from __future__ import annotations
@@ -74,6 +76,17 @@ def jacobian_grid(M: Tensor, n_steps: int) -> tuple[Tensor, Tensor]:
     return (u[:, None] ** torch.arange(M.shape[1], dtype=M.dtype)) @ M.T, _simpson(n_steps, M.dtype)
 
 
+def jacobian_stride(n_steps: int) -> int:
+    """Grid poses the refinement's Jacobian uses: every k-th of the ``n_steps`` steps, k the largest
+    divisor leaving an even number >= 16 of intervals (1 if none does). Simpson on 16 intervals is
+    accurate to ~3e-4 relative on the benchmark problems (64 steps: 4x fewer poses to keep and sum);
+    that error only slows the convergence a little, it does not move the solution."""
+    for k in range(n_steps // 16, 1, -1):
+        if n_steps % k == 0 and (n_steps // k) % 2 == 0:
+            return k
+    return 1
+
+
 def _end_residual(R: Tensor, d: Tensor, g_inv: Tensor) -> Tensor:
     """``log(g_inv g_hat_T)`` (b, 6) from grid pose planes R (3, 3, Q, b), d (3, Q, b)."""
     return se3.log(g_inv @ se3.assemble_planes(R[:, :, -1], d[:, -1]), check=False)
@@ -81,24 +94,22 @@ def _end_residual(R: Tensor, d: Tensor, g_inv: Tensor) -> Tensor:
 
 def _jacobian_planes(R: Tensor, d: Tensor, r: Tensor, T: Tensor, grid: tuple[Tensor, Tensor]) -> Tensor:
     """Linearised Jacobian (b, 6, 6 n_c) of the pose residual ``r`` (b, 6) from the grid pose planes
-    R (3, 3, Q, b), d (3, Q, b) of the current iterate (:func:`pose_jacobian`)."""
+    R (3, 3, Q, b), d (3, Q, b) of the current iterate (:func:`pose_jacobian`); ``grid`` is
+    :func:`jacobian_grid` on those Q - 1 intervals."""
     phi, wq = grid
-    b = r.shape[0]
+    b, n_c = r.shape[0], phi.shape[1]
     # Ad(G_T^-1 G_q) = Ad(G_T^-1) Ad(G_q) and Ad(g) = [[R, 0], [hat(d) R, R]]: the quadrature
     # sum_q w_q phi_q Ad(G_q) needs only the weighted sums of R_q and hat(d_q) R_q (no 6x6 blocks)
     D = torch.stack([integrate._cross0(d, R[:, j]) for j in range(3)], 1)  # hat(d) R, (3, 3, Q, b)
     S = torch.matmul((wq[:, None] * phi).T, torch.cat((R, D)).reshape(18, -1, b))  # (18, n_c, b)
-    S = S.permute(2, 0, 1).reshape(b, 2, 3, 3, -1)
-    SR, SD = S[:, 0], S[:, 1]  # (b, 3, 3, n_c)
-    RT, dT = R[:, :, -1].permute(2, 0, 1), d[:, -1].T  # the end pose
-    Rh = RT.transpose(-1, -2)  # Ad(G_T^-1) = [[Rh, 0], [hat(dh) Rh, Rh]], dh = -Rh dT
-    Dh = _skew(-(Rh @ dT.unsqueeze(-1)).squeeze(-1)) @ Rh
-    top = torch.einsum("bij,bjkl->bikl", Rh, SR)
-    low_left = torch.einsum("bij,bjkl->bikl", Dh, SR) + torch.einsum("bij,bjkl->bikl", Rh, SD)
-    J_eta = torch.cat((torch.cat((top, torch.zeros_like(top)), 2), torch.cat((low_left, top), 2)), 1)
-    J_eta = J_eta * T[:, None, None, None]  # (b, 6, 6, n_c)
-    Jr_inv = torch.linalg.inv(se3.left_jacobian(-r))
-    return torch.einsum("bij,bjkl->bikl", Jr_inv, J_eta).reshape(b, 6, -1)
+    S = S.permute(2, 0, 1).reshape(b, 6, 3 * n_c).contiguous()  # [[SR], [SD]]: rows (part, i), columns (j, l)
+    # the end: A = J_r(r)^-1 Ad(G_T^-1) T, one (6, 6) matrix per problem; J = A [[SR, 0], [SD, SR]]
+    Rh = R[:, :, -1].permute(2, 1, 0).contiguous()  # Ad(G_T^-1) = [[Rh, 0], [hat(dh) Rh, Rh]], dh = -Rh dT
+    Dh = _skew(-(Rh @ d[:, -1].T.unsqueeze(-1)).squeeze(-1)) @ Rh
+    Ad_inv = torch.cat((torch.cat((Rh, torch.zeros_like(Rh)), 2), torch.cat((Dh, Rh), 2)), 1)
+    A = torch.linalg.solve(se3.left_jacobian(-r), Ad_inv * T[:, None, None]).contiguous()  # LAPACK: column-major
+    # columns of the angular coefficients (A [[SR], [SD]]), then of the linear ones (A[:, 3:] SR)
+    return torch.cat((torch.bmm(A, S), torch.bmm(A[:, :, 3:].contiguous(), S[:, :3])), 2)
 
 
 def pose_jacobian(a: Tensor, T: Tensor, g_inv: Tensor, n_steps: int, M: Tensor,
@@ -143,7 +154,8 @@ def gauss_newton(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor,
         raise ValueError(f"jacobian must be 'linearized' or 'autograd', got {jacobian!r}")
     g_inv = se3.inverse(g_target)
     Winv = torch.linalg.inv(W)
-    grid = jacobian_grid(M, n_steps)
+    every = jacobian_stride(n_steps) if jacobian == "linearized" else 1
+    grid = jacobian_grid(M, n_steps // every)
 
     def plan(c: Tensor, idx: Tensor) -> TwistPolynomial:
         return TwistPolynomial.from_normalized(a0[idx] + c @ M, T[idx])
@@ -156,7 +168,7 @@ def gauss_newton(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor,
 
     def sweep(c: Tensor, idx: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Grid pose planes and the residual of iterates ``c`` of the problems ``idx``."""
-        R, d = integrate.pose_planes(plan(c, idx), n_steps)
+        R, d = integrate.pose_planes(plan(c, idx), n_steps, every=every)
         return R, d, _end_residual(R, d, g_inv[idx])
 
     def jac(c: Tensor, idx: Tensor, R: Tensor, d: Tensor, r: Tensor) -> Tensor:

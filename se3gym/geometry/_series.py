@@ -143,14 +143,29 @@ def horner(kind: str, t: Tensor) -> Tensor:
     selected: finite values, zero gradients). Equal to :func:`evaluate` to rounding; no stacking,
     so it suits hot loops over contiguous component planes (:func:`se3gym.geometry.se3._exp`)."""
     t_s, n = SWITCH[kind][t.dtype]
-    c = TAYLOR[kind][:n]
-    s = torch.full_like(t, c[-1])
     plain = _plain(t)  # no autograd or functorch transform sees t: in place, and a data-dependent branch
+    t_max = (float(t.max()) if t.numel() else 0.0) if plain else None
+    small = plain and t_max < t_s  # all on the series side (the integrators' small steps)
+    c = TAYLOR[kind][:_terms(kind, t.dtype, t_max) if small else n]
+    s = torch.full_like(t, c[-1])
     for a in reversed(c[:-1]):
         s = s.mul_(t).add_(a) if plain else s * t + a
-    if plain and (t.numel() == 0 or float(t.max()) < t_s):  # all on the series side (small steps)
+    if small:
         return s
     return torch.where(t < t_s, s, _closed(kind, torch.clamp(t, min=t_s)))
+
+
+def _terms(kind: str, dtype: torch.dtype, t_max: float) -> int:
+    """Series terms :func:`horner` needs for ``t <= t_max`` below the switch point: the fewest whose
+    first omitted term is below a quarter ulp of ``f(0)`` (the series alternate with falling terms,
+    so the tail is smaller still), at most ``SWITCH``'s count. Small steps need a few terms only."""
+    c = TAYLOR[kind]
+    n = SWITCH[kind][dtype][1]
+    bound = 0.25 * torch.finfo(dtype).eps * abs(c[0])
+    for k in range(1, n):
+        if abs(c[k]) * t_max**k <= bound:
+            return k
+    return n
 
 
 def series(kind: str, t: Tensor, n: int | None = None) -> Tensor:

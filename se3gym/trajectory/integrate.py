@@ -47,9 +47,9 @@ def _cross0(a: Tensor, b: Tensor) -> Tensor:
     return torch.stack((a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]))
 
 
-def increment_planes(poly, n_steps: int, method: str = "magnus4") -> Tensor:
-    """:func:`increments` as component planes: (6, n_steps, B), B the flattened batch. ``poly``: a
-    TwistPolynomial, or any curve with its ``twist(tau=...)``, ``T``, ``shape`` and ``dtype``."""
+def _increment_components(poly, n_steps: int, method: str) -> tuple[Tensor, ...]:
+    """The six component planes (n_steps, B) of :func:`increment_planes` (no stacking: what
+    :func:`se3.exp_planes` takes)."""
     a = getattr(poly, "normalized", None)
     if a is not None:  # a polynomial: the twists at all nodes as one product with the node powers
         a = a.reshape(-1, 6, a.shape[-1])
@@ -60,13 +60,22 @@ def increment_planes(poly, n_steps: int, method: str = "magnus4") -> Tensor:
         X = poly.twist(tau=tau).reshape(-1, tau.shape[0], 6).permute(2, 1, 0)
     h = (torch.as_tensor(poly.T, dtype=X.dtype).reshape(-1) / n_steps)
     if method == "euler":
-        return h * X
-    X1, X2 = X[:, :n_steps], X[:, n_steps:]
-    w1, v1, w2, v2 = X1[:3], X1[3:], X2[:3], X2[3:]
-    k = (math.sqrt(3.0) / 12.0) * h * h
-    w = 0.5 * h * (w1 + w2) + k * _cross0(w1, w2)
-    v = 0.5 * h * (v1 + v2) + k * (_cross0(w1, v2) - _cross0(w2, v1))
-    return torch.cat((w, v))
+        return tuple((h * X).unbind(0))
+    (w1x, w1y, w1z, v1x, v1y, v1z), (w2x, w2y, w2z, v2x, v2y, v2z) = X[:, :n_steps].unbind(0), X[:, n_steps:].unbind(0)
+    k, hh = (math.sqrt(3.0) / 12.0) * h * h, 0.5 * h
+    # Omega = h/2 (xi_1 + xi_2) + k [xi_1, xi_2]; [xi_1, xi_2] = (w1 x w2, w1 x v2 - w2 x v1)
+    return (torch.addcmul(hh * (w1x + w2x), k, w1y * w2z - w1z * w2y),
+            torch.addcmul(hh * (w1y + w2y), k, w1z * w2x - w1x * w2z),
+            torch.addcmul(hh * (w1z + w2z), k, w1x * w2y - w1y * w2x),
+            torch.addcmul(hh * (v1x + v2x), k, (w1y * v2z - w1z * v2y) - (w2y * v1z - w2z * v1y)),
+            torch.addcmul(hh * (v1y + v2y), k, (w1z * v2x - w1x * v2z) - (w2z * v1x - w2x * v1z)),
+            torch.addcmul(hh * (v1z + v2z), k, (w1x * v2y - w1y * v2x) - (w2x * v1y - w2y * v1x)))
+
+
+def increment_planes(poly, n_steps: int, method: str = "magnus4") -> Tensor:
+    """:func:`increments` as component planes: (6, n_steps, B), B the flattened batch. ``poly``: a
+    TwistPolynomial, or any curve with its ``twist(tau=...)``, ``T``, ``shape`` and ``dtype``."""
+    return torch.stack(_increment_components(poly, n_steps, method))
 
 
 def increments(poly, n_steps: int, method: str = "magnus4") -> Tensor:
@@ -137,12 +146,22 @@ def _start_planes(g0: Tensor | None, batch, B: int) -> tuple[Tensor, Tensor] | N
     return g[:, :3, :3].permute(1, 2, 0), g[:, :3, 3].permute(1, 0)
 
 
-def pose_planes(poly, n_steps: int, method: str = "magnus4", g0: Tensor | None = None) -> tuple[Tensor, Tensor]:
-    """:func:`poses` as planes (inner helper, arguments trusted): R (3, 3, n_steps+1, B) and
-    d (3, n_steps+1, B), B the flattened batch, the first grid point the start."""
-    Om = increment_planes(poly, n_steps, method)
-    B = Om.shape[-1]
-    R, d = se3.exp_planes(*Om.unbind(0))
+def pose_planes(poly, n_steps: int, method: str = "magnus4", g0: Tensor | None = None,
+                every: int = 1) -> tuple[Tensor, Tensor]:
+    """:func:`poses` as planes (inner helper, arguments trusted): R (3, 3, n_steps/every+1, B) and
+    d (3, n_steps/every+1, B), B the flattened batch, the first grid point the start. ``every``
+    (a divisor of ``n_steps``): only every ``every``-th grid pose (the ``every`` steps between two
+    of them multiplied as a tree), the last one still the end pose."""
+    Om = _increment_components(poly, n_steps, method)
+    B = Om[0].shape[-1]
+    R, d = se3.exp_planes(*Om)
+    if every > 1:  # steps (N, B) -> (every, N/every * B): the tree runs along the first axis
+        if n_steps % every:
+            raise ValueError(f"every={every} does not divide n_steps={n_steps}")
+        nC = n_steps // every
+        R, d = _tree(R.unflatten(2, (nC, every)).transpose(2, 3).flatten(3),
+                     d.unflatten(1, (nC, every)).transpose(1, 2).flatten(2))
+        R, d = R.unflatten(2, (nC, B)), d.unflatten(1, (nC, B))
     start = _start_planes(g0, poly.shape, B)
     R, d = _scan(R, d, start)
     R0, d0 = _identity_planes((B,), R) if start is None else start
@@ -216,7 +235,6 @@ def end_pose(poly, n_steps: int, method: str = "magnus4", g0: Tensor | None = No
     """Pose at ``T``: ``g0 prod_k exp(Omega_k)``, (..., 4, 4)."""
     _check(n_steps, method)
     g0 = _start(poly, g0)
-    Om = increment_planes(poly, n_steps, method)
-    R, d = _tree(*se3.exp_planes(*Om.unbind(0)))
+    R, d = _tree(*se3.exp_planes(*_increment_components(poly, n_steps, method)))
     g = se3.assemble_planes(R, d).reshape(poly.shape + (4, 4))
     return g if g0 is None else g0 @ g

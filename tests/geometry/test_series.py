@@ -63,10 +63,28 @@ def test_horner_shortcut_below_the_switch_point(kind, dtype):
     t_s = _series.SWITCH[kind][dtype][0]
     small = torch.linspace(0.0, 0.99 * t_s, 50, dtype=dtype)
     mixed = torch.cat((small, torch.tensor([2.0 * t_s, 5.0], dtype=dtype)))
-    torch.testing.assert_close(_series.horner(kind, small), _series.horner(kind, mixed)[:50], rtol=0, atol=0)
+    eps = torch.finfo(dtype).eps  # the shortcut may drop series terms below a quarter ulp
+    torch.testing.assert_close(_series.horner(kind, small), _series.horner(kind, mixed)[:50], rtol=eps, atol=0)
     x, y = small.clone().requires_grad_(True), mixed.clone().requires_grad_(True)
     (g,) = torch.autograd.grad(_series.horner(kind, x).sum(), x)
     (g_mixed,) = torch.autograd.grad(_series.horner(kind, y).sum(), y)
     torch.testing.assert_close(g, g_mixed[:50], rtol=0, atol=0)
     batched = torch.func.vmap(lambda v: _series.horner(kind, v))(mixed.reshape(2, 26))
     torch.testing.assert_close(batched.reshape(-1), _series.horner(kind, mixed), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("kind", ["sinc", "cosc", "sinc3", "cosc4", "q3", "jinv"])
+def test_horner_drops_only_negligible_terms(kind, dtype):
+    """Below the switch point horner evaluates only the terms ``t_max`` needs: fewer for small
+    steps, and the value within an ulp of the full series everywhere up to ``t_max``."""
+    t_s, n = _series.SWITCH[kind][dtype]
+    counts = []
+    for t_max in (1e-6, 1e-3, 1e-2, 0.1 * t_s, 0.99 * t_s):
+        t = torch.linspace(0.0, t_max, 200, dtype=dtype)
+        k = _series._terms(kind, dtype, t_max)
+        counts.append(k)
+        full = _series.series(kind, t.double(), n)  # the full series, float64
+        got = _series.horner(kind, t).double()
+        assert float(((got - full).abs() / full.abs()).max()) <= 1.5 * torch.finfo(dtype).eps
+    assert counts == sorted(counts) and counts[0] < n and counts[-1] <= n

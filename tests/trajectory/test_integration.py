@@ -108,6 +108,30 @@ def test_pose_scans_equal_the_sequential_product(gen, n, batch):
         torch.testing.assert_close(poly.end_pose(n, g0=start), want[:, -1], rtol=1e-13, atol=1e-13)
 
 
+@pytest.mark.parametrize("every", [2, 4, 16])
+def test_coarse_pose_planes_are_the_fine_grid_every_kth_pose(gen, every):
+    """``pose_planes(..., every=k)`` (the refinement's Jacobian grid) keeps every k-th pose of the
+    full grid, from the start to the end pose, with the steps between two multiplied as a tree."""
+    n, batch = 64, 5
+    poly = TwistPolynomial.from_normalized(torch.randn(batch, 6, 6, generator=gen, dtype=F64),
+                                           0.5 + torch.rand(batch, generator=gen, dtype=F64))
+    g0 = se3.exp(torch.randn(batch, 6, generator=gen, dtype=F64))
+    for start in (None, g0):
+        R, d = integrate.pose_planes(poly, n, g0=start)
+        Rc, dc = integrate.pose_planes(poly, n, g0=start, every=every)
+        assert Rc.shape == (3, 3, n // every + 1, batch) and dc.shape == (3, n // every + 1, batch)
+        torch.testing.assert_close(Rc, R[:, :, ::every], rtol=1e-13, atol=1e-13)
+        torch.testing.assert_close(dc, d[:, ::every], rtol=1e-13, atol=1e-13)
+    with pytest.raises(ValueError, match="every=5 does not divide n_steps=64"):
+        integrate.pose_planes(poly, n, every=5)
+
+
+def test_refinement_jacobian_stride():
+    from se3gym.generator.refine import jacobian_stride
+
+    assert [jacobian_stride(n) for n in (4, 16, 32, 64, 100, 128, 33)] == [1, 1, 2, 4, 5, 8, 1]
+
+
 def test_a_curve_with_only_a_twist_method_integrates_like_the_polynomial(gen):
     """The integrators accept any curve with ``twist(tau=...)``, ``T``, ``shape``, ``dtype``
     (the PINN baseline's network curve): the same increments as the polynomial itself."""
