@@ -92,6 +92,36 @@ def _flat_tensors(degree: int, s: int, dtype: torch.dtype, device) -> tuple[Tens
     return torch.as_tensor(L1, dtype=dtype, device=device), torch.as_tensor(h, dtype=dtype, device=device)
 
 
+@lru_cache(maxsize=64)
+def _boundary_map(degree: int, s: int, dtype: torch.dtype, device) -> Tensor:
+    """(2 (s-1), n+1) map ``K`` of :func:`boundary_part` (the completion of unit boundary data at
+    T = 1 and zero free coefficients, one row per datum: start derivatives, then end derivatives)."""
+    nb, nf = s - 1, n_free(degree, s)
+    eye4 = torch.eye(4, dtype=torch.float64)
+    rows = []
+    for end in ("start", "end"):
+        for k in range(nb):
+            data = {f: torch.zeros(6, dtype=torch.float64) for f in ("xi0", "xiT", "dxi0", "dxiT")}
+            data[("xi" if k == 0 else "dxi") + ("0" if end == "start" else "T")] = torch.ones(6, dtype=torch.float64)
+            a = complete_coefficients(torch.zeros(6, nf, dtype=torch.float64), Boundary(eye4, eye4, **data), 1.0, s)
+            rows.append(a[0])
+    K = torch.stack(rows) if rows else torch.zeros(0, degree + 1, dtype=torch.float64)
+    return K.to(dtype=dtype, device=device)
+
+
+def boundary_part(boundary: Boundary, T: Tensor, s: int, degree: int) -> Tensor:
+    """The completed coefficients at zero free coefficients, (..., 6, n+1): completion is linear in
+    the normalised boundary data ``T^k xi^(k)`` (k < s - 1, both ends), so this is one product with a
+    constant map, equal to ``complete_coefficients(0, boundary, T, s)`` (tested) in a few operations."""
+    K = _boundary_map(degree, s, T.dtype, T.device)
+    if s == 1:
+        return T.new_zeros(T.shape + (6, degree + 1))
+    Tb = T[..., None]
+    cols = [Tb ** k * boundary.derivative(k, end) if k else boundary.derivative(k, end).expand(T.shape + (6,))
+            for end in ("start", "end") for k in range(s - 1)]
+    return torch.stack(cols, -1) @ K
+
+
 def flat_free(boundary: Boundary, T: Tensor, s: int, degree: int, log_g: Tensor | None = None) -> Tensor:
     """Free coefficients ``c_f`` (..., 6, n_f) of the flat guess (normalised time, twist units).
 
@@ -109,9 +139,7 @@ def flat_free_and_part(boundary: Boundary, T: Tensor, s: int, degree: int,
     """:func:`flat_free` and the completed boundary part ``a_part`` (..., 6, n+1) it is built on
     (the coefficients at ``c_f = 0``): any completion is ``a_part + c_f @ homogeneous(degree, s).T``."""
     L1, h = _flat_tensors(degree, s, T.dtype, T.device)
-    nf = n_free(degree, s)
-    zeros = T.new_zeros(T.shape + (6, nf))
-    a_part = complete_coefficients(zeros, boundary, T, s)  # (..., 6, n+1)
+    a_part = boundary_part(boundary, T, s, degree)  # (..., 6, n+1)
     if log_g is None:
         log_g = se3.log(boundary.relative(), check=False)
     return a_part @ L1 + (log_g / T[..., None])[..., None] * h, a_part

@@ -91,3 +91,25 @@ def test_completion_through_the_prior_part_equals_a_second_completion():
         got = model.coefficients(out["c"], bd, out["T"], out["log_g"])
         want = complete_coefficients(flat_free(bd, out["T"], 3, 12, out["log_g"]) + out["c"], bd, out["T"], 3)
     torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-10)
+
+
+@pytest.mark.parametrize("s", [1, 2, 3])
+@pytest.mark.parametrize("degree", [5, 12])
+def test_boundary_part_equals_the_completion_at_zero_free_coefficients(s, degree):
+    """The closed-form boundary part (one product with a constant map) is the completion of zero
+    free coefficients, at any T, with gradients through T and the boundary data."""
+    from se3gym.generator.prior import boundary_part
+    from se3gym.trajectory import Boundary, complete_coefficients, n_free
+
+    g = torch.Generator().manual_seed(s * 100 + degree)
+    B, f64 = 7, torch.float64
+    data = {k: torch.randn(B, 6, generator=g, dtype=f64) for k in ("xi0", "xiT", "dxi0", "dxiT")}
+    eye = torch.eye(4, dtype=f64).expand(B, 4, 4)
+    bd = Boundary(eye, se3.exp(0.5 * torch.randn(B, 6, generator=g, dtype=f64)), **data)
+    T = (0.3 + 2.0 * torch.rand(B, generator=g, dtype=f64)).requires_grad_(True)
+    want = complete_coefficients(torch.zeros(B, 6, n_free(degree, s), dtype=f64), bd, T, s)
+    got = boundary_part(bd, T, s, degree)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    if s == 3:  # (T enters through T xi'; for s <= 2 the part does not depend on T)
+        (gw,), (gg,) = torch.autograd.grad(want.square().sum(), T), torch.autograd.grad(got.square().sum(), T)
+        torch.testing.assert_close(gg, gw, rtol=1e-10, atol=1e-10)
