@@ -1,6 +1,7 @@
 """``se3gym bench generator``: speed of the trained generator, and its speed-up over the reference.
 
-Times (best of ``--repeats`` after one warm-up, this process, ``--threads`` torch threads):
+Times (best of ``--repeats`` after one warm-up, this process, ``--threads`` torch threads; a plan
+and its refined variants are timed in interleaved rounds, so the extra times compare like with like):
 
 - batch plan + integration: ``gen.plan`` on ``--batch`` problems, then the poses on a
   ``n_steps``-step Magnus-4 grid (what a user needs to fly the plan);
@@ -39,12 +40,21 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def _best(fn, repeats: int) -> float:
-    fn()  # warm-up
-    best = float("inf")
+    return _best_interleaved([fn], repeats)[0]
+
+
+def _best_interleaved(fns, repeats: int) -> list[float]:
+    """Best time of each of ``fns`` over ``repeats`` rounds, one call of each per round (after one
+    warm-up round): a busy spell on the machine then hits a plan and its refined variant alike, so
+    the difference of two minima (the refinement's extra time) is not skewed by when each ran."""
+    for fn in fns:
+        fn()  # warm-up
+    best = [float("inf")] * len(fns)
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            fn()
+            best[i] = min(best[i], time.perf_counter() - t0)
     return best
 
 
@@ -94,11 +104,12 @@ def run(args: argparse.Namespace) -> int:
         poly = gen.plan(bd, W, warn=False)
         poly.poses(n_steps)
 
-    t_batch = _best(batch_plan, args.repeats)
-    t_batch_refine = _best(lambda: gen.plan(bd, W, refine=True, warn=False).poses(n_steps), args.repeats)
-    t_batch_refine6 = _best(lambda: gen.plan(bd, W, refine=True, tol=1e-6, warn=False).poses(n_steps), args.repeats)
-    t_single = _best(lambda: gen.plan(one_bd, one_W, warn=False), args.repeats)
-    t_single_refine = _best(lambda: gen.plan(one_bd, one_W, refine=True, warn=False), args.repeats)
+    t_batch, t_batch_refine, t_batch_refine6 = _best_interleaved(
+        [batch_plan, lambda: gen.plan(bd, W, refine=True, warn=False).poses(n_steps),
+         lambda: gen.plan(bd, W, refine=True, tol=1e-6, warn=False).poses(n_steps)], args.repeats)
+    t_single, t_single_refine = _best_interleaved(
+        [lambda: gen.plan(one_bd, one_W, warn=False), lambda: gen.plan(one_bd, one_W, refine=True, warn=False)],
+        args.repeats)
     t_batch_energy = _best(lambda: gen.plan(bd, W, refine="energy", warn=False).poses(n_steps), max(1, args.repeats // 2))
     t_single_energy = _best(lambda: gen.plan(one_bd, one_W, refine="energy", warn=False), args.repeats)
     pose_refined, info = gen.plan(bd, W, refine=True, return_info=True, warn=False)
@@ -136,7 +147,8 @@ def run(args: argparse.Namespace) -> int:
     rows = [[k, v] for k, v in result.items() if k != "machine"]
     md = "# Generator speed\n\n" + markdown_table(["figure", "value"], rows) + "\n\n" + (
         f"Machine: {result['machine']['cpu']}, {result['machine']['cpu_count']} CPUs, torch "
-        f"{result['machine']['torch']}, {args.threads} threads. Best of {args.repeats} after a warm-up. "
+        f"{result['machine']['torch']}, {args.threads} threads. Best of {args.repeats} after a warm-up "
+        f"(plans and their refined variants in interleaved rounds). "
         f"Allocator tuned (`se3gym.perf`): {'yes' if result['allocator_tuned'] else 'no'}.")
     print(md)
     j, m = write_results(args.out, "generator", result, md)

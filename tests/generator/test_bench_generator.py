@@ -28,3 +28,10 @@ def test_bench_runs_on_a_tiny_checkpoint(tmp_path):
     assert res["energy_energy_refined_mean"] <= res["energy_pose_refined_mean"] and res["energy_ratio_median"] <= 1
     assert isinstance(res["allocator_tuned"], bool)
     assert (tmp_path / "generator.md").read_text().startswith("# Generator speed")
+
+
+def test_interleaved_timing_calls_in_rounds():
+    calls = []
+    best = bench._best_interleaved([lambda: calls.append("a"), lambda: calls.append("b")], 3)
+    assert calls == ["a", "b"] * 4  # the warm-up round, then 3 rounds
+    assert len(best) == 2 and all(0.0 <= t < 1.0 for t in best)
