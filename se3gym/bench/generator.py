@@ -28,6 +28,10 @@ from pathlib import Path
 from se3gym.bench.common import RESULTS_DIR, machine_info, markdown_table, write_results
 
 
+# the issue's speed aims on the 2-core CPU [ms] (``batch_*``: per batch of 512 problems)
+TARGETS = {"batch_plan_integrate_ms": "<= 20", "single_plan_ms": "<= 2", "batch_refine_tol1e-6_extra_ms": "<= 5"}
+
+
 def build_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", type=Path, default=None, help="generator checkpoint (default: the shipped one)")
     parser.add_argument("--data", type=Path, default=None, help="dataset folder; its test split is used")
@@ -144,8 +148,9 @@ def run(args: argparse.Namespace) -> int:
         t_ref = float(ref["time_s"].mean())
         result.update(reference_s_per_problem=t_ref, reference_success=float(ref["success"].mean()),
                       speedup_batched=t_ref / (t_batch / args.batch), speedup_single=t_ref / t_single)
-    rows = [[k, v] for k, v in result.items() if k != "machine"]
-    md = "# Generator speed\n\n" + markdown_table(["figure", "value"], rows) + "\n\n" + (
+    rows = [[k, v, TARGETS.get(k, "")] for k, v in result.items() if k != "machine"]
+    table = markdown_table(["figure", "value", "target (issue 5, batch 512)"], rows)
+    md = "# Generator speed\n\n" + table + "\n\n" + (
         f"Machine: {result['machine']['cpu']}, {result['machine']['cpu_count']} CPUs, torch "
         f"{result['machine']['torch']}, {args.threads} threads. Best of {args.repeats} after a warm-up "
         f"(plans and their refined variants in interleaved rounds). "
