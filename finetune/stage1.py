@@ -28,56 +28,33 @@ from se3gym.envs.units import PlanningUnits
 from se3gym.generator import checkpoint as ckpt
 from se3gym.generator.losses import LossConfig, Multipliers, loss_terms, total_loss
 from se3gym.generator.model import Generator
-from se3gym.generator.train import evaluate, lr_at
+from se3gym.generator.train import LoopConfig, evaluate, lr_at
 
 
 @dataclass(frozen=True, kw_only=True)
-class FinetuneConfig:
-    """Schedule and bookkeeping of a fine-tuning stage.
+class FinetuneConfig(LoopConfig):
+    """Schedule and bookkeeping of a fine-tuning stage: the
+    :class:`~se3gym.generator.train.LoopConfig` fields (with the defaults below) and
 
     Attributes:
         init: checkpoint the stage starts from (stage 1: the pretrained model; stage 2: stage 1's).
-        steps, batch: optimizer steps and problems per step.
-        lr, lr_min, warmup: peak / final learning rate, warmup steps (cosine schedule).
-        weight_decay, grad_clip: AdamW decay, gradient-norm clip.
-        seed: data seed.
-        eval_every: steps between validation rows of ``log.csv``; n_val: validation problems.
-        checkpoint_every_s: seconds between snapshots [s].
-        out_dir: folder of ``last.pt`` and ``log.csv``; export: model-only checkpoint at the end.
-        threads: torch threads. max_minutes: wall-clock stop [min]. stop_after: stop after this many
-            steps of this invocation (0: never). progress: tqdm bar. dtype: "float32" | "float64".
+        n_val: validation problems.
     """
 
     init: str = "assets/generator.pt"
+    n_val: int = 96
     steps: int = 400
     batch: int = 128
     lr: float = 1.0e-4
     lr_min: float = 1.0e-6
     warmup: int = 20
-    weight_decay: float = 1.0e-5
-    grad_clip: float = 1.0
-    seed: int = 0
-    eval_every: int = 50
-    n_val: int = 96
     checkpoint_every_s: float = 120.0
     out_dir: str = "runs/finetune_stage1"
-    export: str = ""
-    threads: int = 2
-    max_minutes: float = 1.0e9
-    stop_after: int = 0
-    progress: bool = True
-    dtype: str = "float32"
 
     def __post_init__(self) -> None:
-        for name in ("steps", "batch", "eval_every", "n_val", "threads", "warmup"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < (0 if name == "warmup" else 1):
-                raise ValueError(f"{name} must be a positive int, got {getattr(self, name)!r}")
-        for name in ("lr", "lr_min", "grad_clip", "checkpoint_every_s", "max_minutes"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and v > 0 and not math.isnan(v)):
-                raise ValueError(f"{name} must be a number > 0, got {v!r}")
-        if self.dtype not in ("float32", "float64"):
-            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        super().__post_init__()
+        if not isinstance(self.n_val, int) or self.n_val < 1:
+            raise ValueError(f"n_val must be an int >= 1, got {self.n_val!r}")
 
 
 class Objective:

@@ -39,20 +39,18 @@ DEFAULT_CURRICULUM = ((1, 1, 0.06), (2, 1, 0.06), (2, 2, 0.08), (3, 2, 0.1), (4,
 
 
 @dataclass(frozen=True, kw_only=True)
-class TrainConfig:
-    """Training schedule and bookkeeping.
+class LoopConfig:
+    """Schedule and bookkeeping every training loop here shares: the generator's pretraining
+    (:class:`TrainConfig`) and the quadrotor fine-tuning stages (``finetune.stage1.FinetuneConfig``).
 
     Attributes:
         steps: optimizer steps.
-        batch: problems per step (all ranks together; paper: 512).
-        lr, lr_min: peak and final learning rate (cosine after ``warmup`` steps).
+        batch: problems per step (all ranks together).
+        lr, lr_min: peak and final learning rate (cosine after ``warmup`` steps), >= 0.
+        warmup: linear warm-up steps.
         weight_decay, grad_clip: AdamW decay and gradient-norm clip.
-        seed: data and initialization seed.
-        curriculum: stages ``(n_families, n_phases, fraction of steps)``; fractions sum to 1.
+        seed: data (and initialization) seed.
         eval_every: steps between validation measurements (and CSV rows).
-        eval_per_cell: validation problems per (family, phase).
-        stats_problems: problems (all cells) behind the input standardization and the training
-            range of the distribution check.
         checkpoint_every_s: seconds between snapshots [s].
         out_dir: folder of ``last.pt`` and ``log.csv``.
         export: where the model-only checkpoint goes at the end ("" for none).
@@ -61,10 +59,6 @@ class TrainConfig:
         stop_after: stop (with a snapshot) after this many steps of this invocation (0: never).
         progress: show a tqdm bar.
         dtype: ``"float32"`` (or ``"float64"``).
-        init: a generator checkpoint to start from ("" for a fresh network): its weights, input
-            standardization and training range, and its final augmented-Lagrangian multipliers
-            (``meta["metrics"]["lambda_*"]``) — continued training of a pretrained model on a new
-            schedule. Its config must equal ``[generator]``.
     """
 
     steps: int = 2000
@@ -75,10 +69,7 @@ class TrainConfig:
     weight_decay: float = 1.0e-5
     grad_clip: float = 1.0
     seed: int = 0
-    curriculum: tuple = DEFAULT_CURRICULUM
     eval_every: int = 50
-    eval_per_cell: int = 16
-    stats_problems: int = 4096
     checkpoint_every_s: float = 180.0
     out_dir: str = "runs/pretrain"
     export: str = ""
@@ -87,9 +78,46 @@ class TrainConfig:
     stop_after: int = 0
     progress: bool = True
     dtype: str = "float32"
+
+    def __post_init__(self) -> None:
+        for name, low in (("steps", 1), ("batch", 1), ("eval_every", 1), ("threads", 1), ("warmup", 0),
+                          ("stop_after", 0), ("seed", 0)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < low:
+                raise ValueError(f"{name} must be an int >= {low}, got {v!r}")
+        for name, positive in (("lr", False), ("lr_min", False), ("weight_decay", False), ("grad_clip", True),
+                               ("checkpoint_every_s", True), ("max_minutes", True)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and not math.isnan(v)
+                    and (v > 0 if positive else v >= 0)):
+                raise ValueError(f"{name} must be a number {'> 0' if positive else '>= 0'}, got {v!r}")
+        if self.dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig(LoopConfig):
+    """Training schedule and bookkeeping of the pretraining: the :class:`LoopConfig` fields (batch:
+    paper 512) and
+
+    Attributes:
+        curriculum: stages ``(n_families, n_phases, fraction of steps)``; fractions sum to 1.
+        eval_per_cell: validation problems per (family, phase).
+        stats_problems: problems (all cells) behind the input standardization and the training
+            range of the distribution check.
+        init: a generator checkpoint to start from ("" for a fresh network): its weights, input
+            standardization and training range, and its final augmented-Lagrangian multipliers
+            (``meta["metrics"]["lambda_*"]``) — continued training of a pretrained model on a new
+            schedule. Its config must equal ``[generator]``.
+    """
+
+    curriculum: tuple = DEFAULT_CURRICULUM
+    eval_per_cell: int = 16
+    stats_problems: int = 4096
     init: str = ""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         cur = tuple(tuple(c) for c in self.curriculum)
         object.__setattr__(self, "curriculum", cur)
         for f, p, frac in cur:
@@ -98,11 +126,9 @@ class TrainConfig:
                                  f"1 <= phases <= {len(PHASES)}, fraction > 0")
         if abs(sum(c[2] for c in cur) - 1.0) > 1e-6:
             raise ValueError(f"curriculum fractions must sum to 1, got {sum(c[2] for c in cur)}")
-        for name in ("steps", "batch", "eval_every", "eval_per_cell", "threads", "stats_problems"):
+        for name in ("eval_per_cell", "stats_problems"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be an int >= 1, got {getattr(self, name)!r}")
-        if self.dtype not in ("float32", "float64"):
-            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
