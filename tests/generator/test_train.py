@@ -94,3 +94,21 @@ def test_training_can_start_from_a_checkpoint(tmp_path):
     other = dataclasses.replace(other, generator=dataclasses.replace(other.generator, network=net))
     with pytest.raises(ValueError, match="width"):
         train(other, resume=False, log=lambda m: None)
+
+
+@pytest.mark.parametrize("bad, match", [({"lr": -1e-3}, "lr must be a number >= 0"),
+                                        ({"grad_clip": 0.0}, "grad_clip must be a number > 0"),
+                                        ({"warmup": -1}, "warmup must be an int >= 0"),
+                                        ({"steps": True}, "steps must be an int >= 1"),
+                                        ({"max_minutes": float("nan")}, "max_minutes must be a number > 0"),
+                                        ({"dtype": "float16"}, "dtype must be")])
+def test_loop_configs_share_one_validation(bad, match):
+    """Pretraining and fine-tuning take their schedule fields from one LoopConfig: the same checks
+    and messages for both, each keeping its own defaults."""
+    from finetune.stage1 import FinetuneConfig
+
+    for cls in (TrainConfig, FinetuneConfig):
+        with pytest.raises(ValueError, match=match):
+            cls(**bad)
+    assert (TrainConfig().lr, FinetuneConfig().lr) == (1.0e-3, 1.0e-4)
+    assert (TrainConfig().steps, FinetuneConfig().steps) == (2000, 400)
