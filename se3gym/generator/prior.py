@@ -94,7 +94,7 @@ def _flat_tensors(degree: int, s: int, dtype: torch.dtype, device) -> tuple[Tens
 
 @lru_cache(maxsize=64)
 def _boundary_map(degree: int, s: int, dtype: torch.dtype, device) -> Tensor:
-    """(2 (s-1), n+1) map ``K`` of :func:`boundary_part` (the completion of unit boundary data at
+    """(2 (s-1), n+1) map (s >= 2) ``K`` of :func:`boundary_part` (the completion of unit boundary data at
     T = 1 and zero free coefficients, one row per datum: start derivatives, then end derivatives)."""
     nb, nf = s - 1, n_free(degree, s)
     eye4 = torch.eye(4, dtype=torch.float64)
@@ -105,17 +105,16 @@ def _boundary_map(degree: int, s: int, dtype: torch.dtype, device) -> Tensor:
             data[("xi" if k == 0 else "dxi") + ("0" if end == "start" else "T")] = torch.ones(6, dtype=torch.float64)
             a = complete_coefficients(torch.zeros(6, nf, dtype=torch.float64), Boundary(eye4, eye4, **data), 1.0, s)
             rows.append(a[0])
-    K = torch.stack(rows) if rows else torch.zeros(0, degree + 1, dtype=torch.float64)
-    return K.to(dtype=dtype, device=device)
+    return torch.stack(rows).to(dtype=dtype, device=device)
 
 
 def boundary_part(boundary: Boundary, T: Tensor, s: int, degree: int) -> Tensor:
     """The completed coefficients at zero free coefficients, (..., 6, n+1): completion is linear in
     the normalised boundary data ``T^k xi^(k)`` (k < s - 1, both ends), so this is one product with a
     constant map, equal to ``complete_coefficients(0, boundary, T, s)`` (tested) in a few operations."""
-    K = _boundary_map(degree, s, T.dtype, T.device)
-    if s == 1:
+    if s == 1:  # no boundary twist data
         return T.new_zeros(T.shape + (6, degree + 1))
+    K = _boundary_map(degree, s, T.dtype, T.device)
     Tb = T[..., None]
     cols = [Tb ** k * boundary.derivative(k, end) if k else boundary.derivative(k, end).expand(T.shape + (6,))
             for end in ("start", "end") for k in range(s - 1)]
