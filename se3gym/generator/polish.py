@@ -161,14 +161,19 @@ def residual_jacobian(a: Tensor, T: Tensor, L: Tensor, s: int, M: Tensor, nodes:
     ``phi = u^k M^T`` (derivatives ``phi'/T``, ``phi''/T^2``).
     """
     poly = TwistPolynomial.from_normalized(a, T)
-    V = [poly.twist(tau=nodes, order=k) for k in range(s)]  # (b, Q, 6) each
+    V = [poly.twist(tau=nodes, order=k).contiguous() for k in range(s)]  # (b, Q, 6) each (batched products below)
     eye = torch.eye(6, dtype=a.dtype)
 
+    # G(x)_qik = gamma_ijk x_qj and H(x)_qij = gamma_ijk x_qk as batched products with contiguous
+    # (b, 6, 36) layouts of gamma (einsum's own layouts made bmm copy every (Q, 6) matrix)
+    g_j = gamma.permute(0, 2, 1, 3).reshape(-1, 6, 36)  # [b, j, (i, k)]
+    g_k = gamma.permute(0, 3, 1, 2).reshape(-1, 6, 36)  # [b, k, (i, j)]
+
     def G(x):
-        return torch.einsum("bijk,bqj->bqik", gamma, x)
+        return torch.bmm(x, g_j).unflatten(-1, (6, 6))
 
     def H(x):
-        return torch.einsum("bijk,bqk->bqij", gamma, x)
+        return torch.bmm(x, g_k).unflatten(-1, (6, 6))
 
     def nab(x, y):
         return torch.einsum("bqik,bqk->bqi", G(x), y)
