@@ -270,9 +270,12 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
         R = _residuals(a, Tv, L[idx], s, nodes, sw)
         return R if dyn is None else torch.cat((R, dyn.residuals(a, Tv, w_dyn[idx])), -1)
 
+    def objective(c: Tensor, Tv: Tensor, idx: Tensor) -> Tensor:
+        return res_all(base(Tv, idx) + c @ M, Tv, idx).square().sum(-1) + alpha_t * Tv * free_T
+
     def merit(c: Tensor, Tv: Tensor, rho: Tensor, idx: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """(merit, objective, |r|_W^2) of the problems ``idx``."""
-        J = res_all(base(Tv, idx) + c @ M, Tv, idx).square().sum(-1) + alpha_t * Tv * free_T
+        J = objective(c, Tv, idx)
         r = pose_res(c, Tv, idx)
         e = (r * (W[idx] @ r.unsqueeze(-1)).squeeze(-1)).sum(-1).clamp_min(0)
         return J + rho * e.sqrt(), J, e
@@ -281,7 +284,7 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     if limits is not None:  # the penalty weight, relative to the start's objective
         if not (dyn_weight > 0 and math.isfinite(dyn_weight)) or int(dyn_points) < 1:
             raise ValueError(f"dyn_weight must be > 0 and dyn_points >= 1, got {dyn_weight!r}, {dyn_points!r}")
-        _, o0, _ = merit(c, T, torch.zeros(B, dtype=f64), everyone)
+        o0 = objective(c, T, everyone)  # (no limits yet: the start's plain objective)
         dyn, w_dyn = DynPenalty(limits, s, M.shape[1], int(dyn_points)), dyn_weight * o0.clamp_min(1e-12)
     _, J0, e0 = merit(c, T, torch.zeros(B, dtype=f64), everyone)
     J, e = J0.clone(), e0.clone()  # objective and pose error of the current iterate

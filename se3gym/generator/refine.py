@@ -87,6 +87,11 @@ def jacobian_stride(n_steps: int) -> int:
     return 1
 
 
+def _cross0(a: Tensor, b: Tensor) -> Tensor:
+    """Cross product of (3, ...) planes."""
+    return torch.stack((a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]))
+
+
 def _end_residual(R: Tensor, d: Tensor, g_inv: Tensor) -> Tensor:
     """``log(g_inv g_hat_T)`` (b, 6) from grid pose planes R (3, 3, Q, b), d (3, Q, b)."""
     return se3.log(g_inv @ se3.assemble_planes(R[:, :, -1], d[:, -1]), check=False)
@@ -100,7 +105,7 @@ def _jacobian_planes(R: Tensor, d: Tensor, r: Tensor, T: Tensor, grid: tuple[Ten
     b, n_c = r.shape[0], phi.shape[1]
     # Ad(G_T^-1 G_q) = Ad(G_T^-1) Ad(G_q) and Ad(g) = [[R, 0], [hat(d) R, R]]: the quadrature
     # sum_q w_q phi_q Ad(G_q) needs only the weighted sums of R_q and hat(d_q) R_q (no 6x6 blocks)
-    D = torch.stack([integrate._cross0(d, R[:, j]) for j in range(3)], 1)  # hat(d) R, (3, 3, Q, b)
+    D = torch.stack([_cross0(d, R[:, j]) for j in range(3)], 1)  # hat(d) R, (3, 3, Q, b)
     S = torch.matmul((wq[:, None] * phi).T, torch.cat((R, D)).reshape(18, -1, b))  # (18, n_c, b)
     S = S.permute(2, 0, 1).reshape(b, 6, 3 * n_c).contiguous()  # [[SR], [SD]]: rows (part, i), columns (j, l)
     # the end: A = J_r(r)^-1 Ad(G_T^-1) T, one (6, 6) matrix per problem; J = A [[SR, 0], [SD, SR]]

@@ -42,11 +42,6 @@ def _node_powers(n_coef: int, n_steps: int, method: str, dtype: torch.dtype, dev
     return (tau[:, None] ** torch.arange(n_coef, dtype=torch.float64)).to(dtype=dtype, device=device)
 
 
-def _cross0(a: Tensor, b: Tensor) -> Tensor:
-    """Cross product of (3, ...) planes."""
-    return torch.stack((a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]))
-
-
 def _increment_components(poly, n_steps: int, method: str) -> tuple[Tensor, ...]:
     """The six component planes (n_steps, B) of :func:`increment_planes` (no stacking: what
     :func:`se3.exp_planes` takes)."""
