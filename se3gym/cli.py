@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     name = argv[0]
     from se3gym.perf import tune_from_env
 
-    tune_from_env()  # glibc keeps freed tensor memory (se3gym.perf): fewer page faults in batched work
+    tune_from_env()  # before torch loads: short OpenMP spin, glibc keeps freed memory (se3gym.perf)
     module = importlib.import_module(COMMANDS[name][0])
     parser = argparse.ArgumentParser(prog=f"se3gym {name}", description=COMMANDS[name][1])
     module.build_parser(parser)

@@ -8,6 +8,8 @@ and its refined variants are timed in interleaved rounds, so the extra times com
 - single plan: ``gen.plan`` on one problem (batch 1);
 - refinement: the extra time of ``refine=True`` for the batch (default tolerance 1e-10, and the
   issue's 1e-6), and for one problem;
+- the same batch plan and 1e-6 refinement on the torch paths (compiled kernels switched off,
+  ``_torch`` rows), timed in the same rounds: the kernels' speed-up as a ratio;
 - energy refinement: the extra time of ``refine="energy"`` (energy polish at the network's T, then
   the pose refinement) for the batch and for one problem, with the mean energy ``J_s`` before
   and after (pose-refined vs energy-refined plans of the same problems);
@@ -90,7 +92,8 @@ def run(args: argparse.Namespace) -> int:
 
     from se3gym.generator import Generator
     from se3gym.geometry import metrics
-    from se3gym.perf import allocator_tuned
+    from se3gym.perf import allocator_tuned, openmp_spin_count
+    from se3gym.trajectory import _kernels
 
     for name in ("batch", "repeats", "threads"):
         if getattr(args, name) < 1:
@@ -108,9 +111,19 @@ def run(args: argparse.Namespace) -> int:
         poly = gen.plan(bd, W, warn=False)
         poly.poses(n_steps)
 
-    t_batch, t_batch_refine, t_batch_refine6 = _best_interleaved(
-        [batch_plan, lambda: gen.plan(bd, W, refine=True, warn=False).poses(n_steps),
-         lambda: gen.plan(bd, W, refine=True, tol=1e-6, warn=False).poses(n_steps)], args.repeats)
+    def torch_only(fn):
+        def wrapped():
+            old = _kernels.set_enabled(False)
+            try:
+                fn()
+            finally:
+                _kernels.set_enabled(old)
+        return wrapped
+
+    refine6 = lambda: gen.plan(bd, W, refine=True, tol=1e-6, warn=False).poses(n_steps)  # noqa: E731
+    t_batch, t_batch_refine, t_batch_refine6, t_batch_torch, t_batch_refine6_torch = _best_interleaved(
+        [batch_plan, lambda: gen.plan(bd, W, refine=True, warn=False).poses(n_steps), refine6,
+         torch_only(batch_plan), torch_only(refine6)], args.repeats)
     t_single, t_single_refine = _best_interleaved(
         [lambda: gen.plan(one_bd, one_W, warn=False), lambda: gen.plan(one_bd, one_W, refine=True, warn=False)],
         args.repeats)
@@ -123,11 +136,15 @@ def run(args: argparse.Namespace) -> int:
     J_energy = energy_refined.to(torch.float64).energy(W64, gen.s)
     result = {
         "machine": machine_info(), "checkpoint": str(args.checkpoint or "assets/generator.pt"),
-        "allocator_tuned": allocator_tuned(),
+        "allocator_tuned": allocator_tuned(), "openmp_spin_count": openmp_spin_count(),
+        "compiled_kernels": _kernels.enabled(),
         "batch": args.batch, "n_steps": n_steps,
         "batch_plan_integrate_ms": 1e3 * t_batch,
         "batch_refine_extra_ms": 1e3 * (t_batch_refine - t_batch),
         "batch_refine_tol1e-6_extra_ms": 1e3 * (t_batch_refine6 - t_batch),
+        "batch_plan_integrate_torch_ms": 1e3 * t_batch_torch,
+        "batch_refine_tol1e-6_extra_torch_ms": 1e3 * (t_batch_refine6_torch - t_batch_torch),
+        "refine_tol1e-6_speedup_compiled_vs_torch": (t_batch_refine6_torch - t_batch_torch) / (t_batch_refine6 - t_batch),
         "single_plan_ms": 1e3 * t_single,
         "single_refine_extra_ms": 1e3 * (t_single_refine - t_single),
         "refine_iterations_max": info.max_iterations,
@@ -154,7 +171,9 @@ def run(args: argparse.Namespace) -> int:
         f"Machine: {result['machine']['cpu']}, {result['machine']['cpu_count']} CPUs, torch "
         f"{result['machine']['torch']}, {args.threads} threads. Best of {args.repeats} after a warm-up "
         f"(plans and their refined variants in interleaved rounds). "
-        f"Allocator tuned (`se3gym.perf`): {'yes' if result['allocator_tuned'] else 'no'}.")
+        f"Allocator tuned (`se3gym.perf`): {'yes' if result['allocator_tuned'] else 'no'}; OpenMP spin count "
+        f"(`GOMP_SPINCOUNT`): {result['openmp_spin_count'] or 'default'}; compiled kernels "
+        f"(`se3gym.trajectory._kernels`): {'on' if result['compiled_kernels'] else 'off'} (the `_torch` rows: off).")
     print(md)
     j, m = write_results(args.out, "generator", result, md)
     print(f"wrote {j} and {m}")

@@ -199,14 +199,18 @@ def _flatten(bd: Boundary, W: Tensor, batch: torch.Size) -> tuple[Boundary, Tens
     return Boundary(**fields), W.expand(batch + (6, 6)).reshape(B, 6, 6)
 
 
-def _completion64(gen, out: dict, bd: Boundary, fit_T: bool = False):
+def _completion64(gen, out: dict, bd: Boundary, fit_T: bool = False, reorthonormalize: bool = True):
     """Float64 ``(a0, a0_of, M, c, T, g_rel)`` of the head output: ``a = a0_of(T) + c @ M``
     (completion is affine in ``c``; its boundary part depends on T; ``a0_of(T, idx)`` for a subset
-    ``idx`` of the problems), ``a0 = a0_of(T)`` at the network's T, ``g_rel`` the
-    re-orthonormalised goal relative to the start. ``fit_T``: ``a0_of`` as the fitted Laurent form
-    (:func:`_laurent_in_T`, for many evaluations at other T), else the exact completion."""
+    ``idx`` of the problems), ``a0 = a0_of(T)`` at the network's T, ``g_rel`` the goal relative to
+    the start, re-orthonormalised (``exp(log(.))`` in float64) unless ``reorthonormalize`` is False
+    (:func:`~se3gym.generator.refine.gauss_newton` does it itself). ``fit_T``: ``a0_of`` as the
+    fitted Laurent form (:func:`_laurent_in_T`, for many evaluations at other T), else the exact
+    completion."""
     f64 = torch.float64
-    g_rel = se3.exp(se3.log(bd.relative().to(f64), check=False))  # re-orthonormalised in float64
+    g_rel = bd.relative().to(f64)
+    if reorthonormalize:
+        g_rel = se3.exp(se3.log(g_rel, check=False))
     eye = torch.eye(4, dtype=f64).expand_as(g_rel)
     bd64 = Boundary._trusted(eye, g_rel, *(getattr(bd, k).to(f64) for k in ("xi0", "xiT", "dxi0", "dxiT")))
     T64, log_g64 = out["T"].to(f64), out["log_g"].to(f64)
@@ -232,7 +236,8 @@ def coefficient_map(gen, bd64: Boundary, T64: Tensor, log_g64: Tensor, a0: Tenso
     n_c = gen.net.cfg.n_out
     probe = torch.zeros(n_c, 6, n_c, dtype=a0.dtype)
     probe[:, 0, :] = torch.eye(n_c, dtype=a0.dtype)
-    return gen.coefficients(probe, bd64[:1], T64[:1].expand(n_c), log_g64[:1])[:, 0, :] - a0[:1, 0, :]
+    first = Boundary._trusted(*(getattr(bd64, k)[:1] for k in ("g0", "gT", "xi0", "xiT", "dxi0", "dxiT")))
+    return gen.coefficients(probe, first, T64[:1].expand(n_c), log_g64[:1])[:, 0, :] - a0[:1, 0, :]
 
 
 _FIT_T = (0.5, 0.7, 1.0, 1.4, 2.0, 2.8)  # durations [s] at which the Laurent form is fitted
@@ -282,7 +287,8 @@ def _refine(gen, out: dict, bd: Boundary, W: Tensor, tol: float, max_iter: int, 
     Returns:
         ``(RefineResult, T)``: T (B,) float64 the (possibly changed) durations.
     """
-    a0, a0_of, M, c64, T64, g_rel = _completion64(gen, out, bd, fit_T=free_T and polish_iterations > 0)
+    a0, a0_of, M, c64, T64, g_rel = _completion64(gen, out, bd, fit_T=free_T and polish_iterations > 0,
+                                                  reorthonormalize=polish_iterations > 0)
     W64 = metrics.regularize(W.to(torch.float64))  # a float32 metric is symmetric only to float32 rounding
     e0 = None
     if polish_iterations > 0:

@@ -30,12 +30,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 from torch.func import jacrev
 
 from se3gym.geometry import se3
-from se3gym.trajectory import integrate
+from se3gym.trajectory import _kernels, integrate
 from se3gym.geometry.lie import _skew
 from se3gym.trajectory import TwistPolynomial
 
@@ -131,6 +132,29 @@ def pose_jacobian(a: Tensor, T: Tensor, g_inv: Tensor, n_steps: int, M: Tensor,
     return r, _jacobian_planes(R, d, r, T, jacobian_grid(M, n_steps) if grid is None else grid)
 
 
+def _compiled(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor, W: Tensor, n_steps: int,
+              tol: float, max_iter: int, mu0: float) -> RefineResult:
+    """:func:`gauss_newton` by the compiled per-problem loop (:mod:`._refine_kernel`)."""
+    from se3gym.generator._refine_kernel import gauss_newton_kernel
+
+    f64 = torch.float64
+    every = jacobian_stride(n_steps)
+    phi, wq = jacobian_grid(M.to(f64), n_steps // every)
+    arr = [x.detach().to(f64).contiguous().numpy() for x in (a0, M, c0, T, g_target, W)]
+    arr[2] = arr[2].copy()  # c: refined in place
+    VT = integrate._node_powers_T(a0.shape[-1], n_steps)
+    wphi = (wq[:, None] * phi).contiguous().numpy()
+    B = c0.shape[0]
+    err, err0 = np.empty(B), np.empty(B)
+    iters = np.zeros(B, dtype=np.int64)
+    _kernels.run(gauss_newton_kernel, B, *arr, VT, every, wphi, float(tol), int(max_iter), float(mu0),
+                 err, err0, iters)
+    e = torch.from_numpy(err).to(c0.dtype)
+    return RefineResult(c=torch.from_numpy(arr[2]).to(c0.dtype), pose_error=e,
+                        iterations=torch.from_numpy(iters), converged=e <= tol,
+                        initial_error=torch.from_numpy(err0).to(c0.dtype))
+
+
 def gauss_newton(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor, W: Tensor, n_steps: int, *,
                  tol: float = 1e-10, max_iter: int = 10, mu0: float = 1e-9,
                  jacobian: str = "linearized") -> RefineResult:
@@ -144,7 +168,8 @@ def gauss_newton(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor,
         M: (n_c, n+1) linear map: ``a = a0 + c @ M``.
         c0: (B, 6, n_c) start (the network's prediction).
         T: (B,) durations [s].
-        g_target: (B, 4, 4) goal poses (relative to the start).
+        g_target: (B, 4, 4) goal poses (relative to the start), re-orthonormalised here
+            (``exp(log(.))``: a goal rounded to float32 is a rotation only to float32).
         W: (B, 6, 6) metrics (the residual's norm).
         n_steps: Magnus-4 steps of the end pose.
         tol: stop a problem once ``|r|_W^2 <= tol``.
@@ -157,7 +182,9 @@ def gauss_newton(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor,
     """
     if jacobian not in ("linearized", "autograd"):
         raise ValueError(f"jacobian must be 'linearized' or 'autograd', got {jacobian!r}")
-    g_inv = se3.inverse(g_target)
+    if jacobian == "linearized" and _kernels.enabled() and c0.device.type == "cpu":
+        return _compiled(a0, M, c0, T, g_target, W, n_steps, tol, max_iter, mu0)
+    g_inv = se3.inverse(se3.exp(se3.log(g_target, check=False)))
     Winv = torch.linalg.inv(W)
     every = jacobian_stride(n_steps) if jacobian == "linearized" else 1
     grid = jacobian_grid(M, n_steps // every)

@@ -13,11 +13,13 @@ from __future__ import annotations
 import math
 from functools import lru_cache
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from se3gym._checks import check_tensor
-from se3gym.geometry import se3
+from se3gym.geometry import _series, se3
+from se3gym.trajectory import _kernels
 
 METHODS = ("magnus4", "euler")
 
@@ -163,6 +165,32 @@ def pose_planes(poly, n_steps: int, method: str = "magnus4", g0: Tensor | None =
     return torch.cat((R0.unsqueeze(2), R), 2), torch.cat((d0.unsqueeze(1), d), 1)
 
 
+def _compiled_ok(poly, method: str) -> bool:
+    """The compiled sweep (:mod:`._kernels`) serves this call: Magnus-4 on a CPU TwistPolynomial
+    that no autograd or functorch transform sees (those keep the torch planes)."""
+    a = getattr(poly, "normalized", None)
+    return (method == "magnus4" and a is not None and _kernels.enabled() and a.device.type == "cpu"
+            and _series._plain(a) and _series._plain(poly.T))
+
+
+def _compiled_grid(poly, n_steps: int, every: int) -> Tensor:
+    """(B, n_steps/every + 1, 4, 4) grid poses of the flattened batch by the compiled sweep, in
+    float64 (the caller rounds to the polynomial's dtype)."""
+    f64 = torch.float64
+    a = poly.normalized.reshape(-1, 6, poly.normalized.shape[-1]).to(f64).contiguous().numpy()
+    T = poly.T.reshape(-1).to(f64).contiguous().numpy()
+    VT = _node_powers_T(a.shape[-1], n_steps)
+    G = np.empty((a.shape[0], n_steps // every + 1, 4, 4))
+    _kernels.run(_kernels.poses_kernel, a.shape[0], a, T, VT, every, G)
+    return torch.from_numpy(G)
+
+
+@lru_cache(maxsize=64)
+def _node_powers_T(n_coef: int, n_steps: int) -> np.ndarray:
+    """:func:`_node_powers` (Magnus-4, float64) transposed, (n+1, 2 N), as the kernels take it."""
+    return _node_powers(n_coef, n_steps, "magnus4", torch.float64, None).T.contiguous().numpy()
+
+
 def _start(poly, g0: Tensor | None) -> Tensor | None:
     if g0 is None:
         return None
@@ -196,6 +224,9 @@ def poses(poly, n_steps: int, method: str = "magnus4", g0: Tensor | None = None)
     if batch != poly.shape:  # a batch of starts for one polynomial (or the like)
         a = poly.normalized
         poly = type(poly).from_normalized(a.expand(tuple(batch) + a.shape[-2:]), poly.T.expand(batch))
+    if _compiled_ok(poly, method):
+        G = _compiled_grid(poly, n_steps, 1).to(poly.dtype).reshape(tuple(batch) + (n_steps + 1, 4, 4))
+        return G if g0 is None else g0.unsqueeze(-3) @ G
     R, d = pose_planes(poly, n_steps, method, g0)
     return se3.assemble_planes(R, d).movedim(0, -3).reshape(tuple(batch) + (n_steps + 1, 4, 4))
 
@@ -230,6 +261,9 @@ def end_pose(poly, n_steps: int, method: str = "magnus4", g0: Tensor | None = No
     """Pose at ``T``: ``g0 prod_k exp(Omega_k)``, (..., 4, 4)."""
     _check(n_steps, method)
     g0 = _start(poly, g0)
+    if _compiled_ok(poly, method):
+        g = _compiled_grid(poly, n_steps, n_steps)[:, 1].to(poly.dtype).reshape(poly.shape + (4, 4))
+        return g if g0 is None else g0 @ g
     R, d = _tree(*se3.exp_planes(*_increment_components(poly, n_steps, method)))
     g = se3.assemble_planes(R, d).reshape(poly.shape + (4, 4))
     return g if g0 is None else g0 @ g

@@ -3,7 +3,7 @@ import torch
 
 from se3gym.generator.plan import _flatten, _refine
 from se3gym.generator.refine import gauss_newton
-from se3gym.trajectory import pose_error
+from se3gym.trajectory import _kernels, pose_error
 
 from _gen_helpers import problems, tiny_model
 
@@ -74,3 +74,49 @@ def test_no_refinement_reports_zero_iterations(model):
     _, info = model.plan(ps.boundary(), ps.W, return_info=True)
     assert not info.refined and int(info.iterations.max()) == 0
     torch.testing.assert_close(info.pose_error, info.raw_pose_error)
+
+
+@pytest.mark.skipif(not _kernels.AVAILABLE, reason="numba not installed")
+@pytest.mark.parametrize("tol", [1e-6, 1e-10])
+def test_compiled_refinement_equals_the_torch_loop(model, tol):
+    """The per-problem compiled loop (generator/_refine_kernel.py) runs the torch iteration: the
+    same iteration counts, the same coefficients and errors to rounding (float64)."""
+    ps = problems("WCB", "MM", 24, seed=5)
+    bd, W = _flatten(ps.boundary(), ps.W, torch.Size([24]))
+    with torch.no_grad():
+        out = model.raw(bd, W)
+    compiled = _refine(model, out, bd, W, tol=tol, max_iter=20)[0]
+    old = _kernels.set_enabled(False)
+    try:
+        reference = _refine(model, out, bd, W, tol=tol, max_iter=20)[0]
+    finally:
+        _kernels.set_enabled(old)
+    assert bool(reference.converged.all()) and int(reference.iterations.max()) >= 2
+    assert torch.equal(compiled.iterations, reference.iterations)
+    assert torch.equal(compiled.converged, reference.converged)
+    torch.testing.assert_close(compiled.c, reference.c, rtol=1e-9, atol=1e-10)
+    torch.testing.assert_close(compiled.initial_error, reference.initial_error, rtol=1e-9, atol=1e-14)
+    torch.testing.assert_close(compiled.pose_error, reference.pose_error, rtol=1e-3, atol=1e-15)
+
+
+@pytest.mark.skipif(not _kernels.AVAILABLE, reason="numba not installed")
+def test_compiled_refinement_rejects_a_worse_step_and_stops_at_max_iter():
+    """A goal the polynomial cannot reach with a tiny damping start: the same accept/reject
+    sequence on both paths, and max_iter respected."""
+    from se3gym.geometry import se3
+
+    M = torch.eye(1, dtype=torch.float64)
+    a0 = torch.zeros(3, 6, 1, dtype=torch.float64)
+    target = se3.exp(torch.tensor([[3.0, 0.1, 0.0, 0.3, 0.1, -0.2], [0.0, 2.9, 0.4, 0.5, 0.0, 0.0],
+                                   [0.1, 0.1, 0.1, 0.0, 0.0, 0.1]], dtype=torch.float64))
+    W = torch.diag(torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0, 6.0], dtype=torch.float64)).expand(3, 6, 6)
+    args = (a0, M, torch.zeros(3, 6, 1, dtype=torch.float64), torch.ones(3, dtype=torch.float64), target, W, 4)
+    res = gauss_newton(*args, tol=1e-30, max_iter=3, mu0=1e-3)
+    old = _kernels.set_enabled(False)
+    try:
+        ref = gauss_newton(*args, tol=1e-30, max_iter=3, mu0=1e-3)
+    finally:
+        _kernels.set_enabled(old)
+    assert torch.equal(res.iterations, ref.iterations) and int(res.iterations.max()) == 3
+    torch.testing.assert_close(res.c, ref.c, rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(res.pose_error, ref.pose_error, rtol=1e-9, atol=1e-15)

@@ -1,0 +1,197 @@
+"""The pose refinement of :func:`se3gym.generator.refine.gauss_newton` as one compiled loop per problem.
+
+The same iteration as the torch code (its module docstring): Levenberg-Marquardt on the head output
+``c`` with the linearised Jacobian from every ``every``-th grid pose (Simpson), the minimum-norm
+damped step in the coefficient norm, a step kept only where it lowers ``|r|_W^2``, the damping
+``mu`` divided by 10 on success and multiplied by 10 on failure (clamped to [1e-15, 1e6]), and a
+problem stops once ``|r|_W^2 <= tol`` or after ``max_iter`` iterations. Each problem iterates on
+its own (no batch bookkeeping); the results equal the torch loop's to rounding
+(``tests/generator/test_refine.py`` compares them). Float64; arguments trusted.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from se3gym.trajectory._kernels import exp_into, grid_into, left_jacobian_into, log_into, njit, solve_into
+
+
+@njit
+def _residual(a0b, M, cb, T, VT, every, ginv, W, a, G, X, gT, r):
+    """Grid poses of the iterate ``cb`` (6, n_c) into ``G``, its residual ``log(ginv G_T)`` into
+    ``r``; returns ``|r|_W^2``."""
+    m, nc = a0b.shape[1], M.shape[0]
+    for i in range(6):
+        for j in range(m):
+            s = a0b[i, j]
+            for l in range(nc):
+                s += cb[i, l] * M[l, j]
+            a[i, j] = s
+    grid_into(a, T, VT, every, G, X, gT)
+    Q = G.shape[0] - 1
+    for i in range(3):
+        for j in range(4):
+            gT[i, j] = ginv[i, 0] * G[Q, 0, j] + ginv[i, 1] * G[Q, 1, j] + ginv[i, 2] * G[Q, 2, j] \
+                + (ginv[i, 3] if j == 3 else 0.0)
+    log_into(gT, r)
+    e = 0.0
+    for i in range(6):
+        for j in range(6):
+            e += r[i] * W[i, j] * r[j]
+    return e
+
+
+@njit
+def _linearize(G, r, T, wphi, S, A, Rh, Jl, rneg, scratch):
+    """The linearised Jacobian ``J = A S_full`` (6, 6 n_c) of the residual ``r`` in ``c`` from the grid
+    poses ``G``, in factors (:func:`se3gym.generator.refine._jacobian_planes`): ``A`` (6, 6)
+    ``= J_l(-r)^-1 Ad(G_T^-1) T`` and ``S`` (6, 3 n_c) ``= [[SR], [SD]]``, the Simpson sums of
+    ``phi_q R_q`` and ``phi_q hat(d_q) R_q`` (rows (part, i), columns (j, l)), with
+    ``S_full = [[SR, 0], [SD, SR]]``: the columns of the angular coefficients, then the linear ones."""
+    nq, nc = wphi.shape
+    S[:, :] = 0.0
+    for q in range(nq):
+        dx, dy, dz = G[q, 0, 3], G[q, 1, 3], G[q, 2, 3]
+        for j in range(3):
+            rx, ry, rz = G[q, 0, j], G[q, 1, j], G[q, 2, j]
+            Dx, Dy, Dz = dy * rz - dz * ry, dz * rx - dx * rz, dx * ry - dy * rx  # d x R[:, j]
+            for l in range(nc):
+                w = wphi[q, l]
+                col = j * nc + l
+                S[0, col] += w * rx
+                S[1, col] += w * ry
+                S[2, col] += w * rz
+                S[3, col] += w * Dx
+                S[4, col] += w * Dy
+                S[5, col] += w * Dz
+    Q = nq - 1
+    for i in range(3):
+        for j in range(3):
+            Rh[i, j] = G[Q, j, i]
+    dh0 = -(Rh[0, 0] * G[Q, 0, 3] + Rh[0, 1] * G[Q, 1, 3] + Rh[0, 2] * G[Q, 2, 3])
+    dh1 = -(Rh[1, 0] * G[Q, 0, 3] + Rh[1, 1] * G[Q, 1, 3] + Rh[1, 2] * G[Q, 2, 3])
+    dh2 = -(Rh[2, 0] * G[Q, 0, 3] + Rh[2, 1] * G[Q, 1, 3] + Rh[2, 2] * G[Q, 2, 3])
+    A[:, :] = 0.0  # Ad(G_T^-1) T = [[Rh, 0], [hat(dh) Rh, Rh]] T
+    for j in range(3):
+        x, y, z = Rh[0, j], Rh[1, j], Rh[2, j]
+        for i in range(3):
+            A[i, j] = Rh[i, j] * T
+            A[i + 3, j + 3] = Rh[i, j] * T
+        A[3, j], A[4, j], A[5, j] = (dh1 * z - dh2 * y) * T, (dh2 * x - dh0 * z) * T, (dh0 * y - dh1 * x) * T
+    for i in range(6):
+        rneg[i] = -r[i]
+    left_jacobian_into(rneg, Jl, scratch)
+    solve_into(Jl, A)
+
+
+@njit
+def _normal(A, S, K, N):
+    """``N = J J^T = A (S_full S_full^T) A^T`` (6, 6) from the factors of :func:`_linearize`;
+    ``S_full S_full^T = [[SR SR^T, SR SD^T], [SD SR^T, SD SD^T + SR SR^T]]`` into ``K``."""
+    n3 = S.shape[1]
+    for i in range(6):
+        for j in range(i + 1):
+            s = 0.0
+            for k in range(n3):
+                s += S[i, k] * S[j, k]
+            K[i, j] = s
+    for i in range(3):  # the second block column [0; SR] adds SR SR^T to the lower-right block
+        for j in range(i + 1):
+            K[i + 3, j + 3] += K[i, j]
+    for i in range(6):
+        for j in range(i):
+            K[j, i] = K[i, j]
+    for i in range(6):  # N = A K A^T
+        for j in range(6):
+            s = 0.0
+            for k in range(6):
+                t = 0.0
+                for l in range(6):
+                    t += K[k, l] * A[j, l]
+                s += A[i, k] * t
+            N[i, j] = s
+
+
+@njit
+def gauss_newton_kernel(a0, M, c, T, goal, W, VT, every, wphi, tol, max_iter, mu0,
+                        err, err0, iters, lo, hi):
+    """Refine problems ``[lo, hi)`` in place: a0 (B, 6, n+1), M (n_c, n+1), c (B, 6, n_c) (start in,
+    result out), T (B,), goal (B, 4, 4) goal poses (re-orthonormalised here, as ``exp(log(goal))``),
+    W (B, 6, 6) SPD metrics, VT (n+1, 2 N)
+    transposed node powers, wphi (N/every + 1, n_c) Simpson-weighted free basis; writes err (B,)
+    final and err0 (B,) initial ``|r|_W^2`` and iters (B,) int64."""
+    m, nc = a0.shape[2], M.shape[0]
+    nq = wphi.shape[0]
+    a = np.empty((6, m))
+    G = np.empty((nq, 4, 4))
+    Gn = np.empty((nq, 4, 4))
+    X = np.empty((6, VT.shape[1]))
+    gT = np.empty((4, 4))
+    ginv = np.zeros((4, 4))
+    Winv = np.empty((6, 6))
+    Wc = np.empty((6, 6))
+    r = np.empty(6)
+    rn = np.empty(6)
+    A = np.empty((6, 6))
+    y = np.empty((6, 1))
+    z = np.empty(6)
+    cand = np.empty((6, nc))
+    S = np.empty((6, 3 * nc))
+    K = np.empty((6, 6))
+    Aj = np.empty((6, 6))
+    Rh = np.empty((3, 3))
+    Jl = np.empty((6, 6))
+    rneg = np.empty(6)
+    scratch = np.empty((8, 3, 3))
+    for b in range(lo, hi):
+        cb = c[b]
+        log_into(goal[b], z)  # the goal re-orthonormalised (a float32 goal is a rotation only to float32)
+        exp_into(z[0], z[1], z[2], z[3], z[4], z[5], gT)
+        for i in range(3):  # goal^-1 = [[R^T, -R^T d], [0, 1]]
+            for j in range(3):
+                ginv[i, j] = gT[j, i]
+        for i in range(3):
+            ginv[i, 3] = -(ginv[i, 0] * gT[0, 3] + ginv[i, 1] * gT[1, 3] + ginv[i, 2] * gT[2, 3])
+        ginv[3, 3] = 1.0
+        for i in range(6):
+            for j in range(6):
+                Wc[i, j] = W[b, i, j]
+                Winv[i, j] = 1.0 if i == j else 0.0
+        solve_into(Wc, Winv)
+        e = _residual(a0[b], M, cb, T[b], VT, every, ginv, W[b], a, G, X, gT, r)
+        err0[b] = e
+        mu = mu0
+        it = 0
+        while it < max_iter and e > tol:
+            _linearize(G, r, T[b], wphi, S, Aj, Rh, Jl, rneg, scratch)
+            _normal(Aj, S, K, A)
+            for i in range(6):  # (J J^T + mu |r|_W^2 W^-1) y = r
+                for j in range(6):
+                    A[i, j] += mu * e * Winv[i, j]
+                y[i, 0] = r[i]
+            solve_into(A, y)
+            for k in range(6):  # delta = -J^T y = -S_full^T (A^T y), laid out as c (component, coefficient)
+                s = 0.0
+                for i in range(6):
+                    s += Aj[i, k] * y[i, 0]
+                z[k] = s
+            for j in range(3):
+                for l in range(nc):
+                    col = j * nc + l
+                    s = 0.0
+                    for p in range(6):
+                        s += S[p, col] * z[p]
+                    cand[j, l] = cb[j, l] - s
+                    cand[j + 3, l] = cb[j + 3, l] - (S[0, col] * z[3] + S[1, col] * z[4] + S[2, col] * z[5])
+            e_new = _residual(a0[b], M, cand, T[b], VT, every, ginv, W[b], a, Gn, X, gT, rn)
+            if e_new < e:  # False for NaN
+                cb[:, :] = cand
+                e = e_new
+                r[:] = rn
+                G[:, :, :] = Gn
+                mu *= 0.1
+            else:
+                mu *= 10.0
+            mu = min(1e6, max(1e-15, mu))
+            it += 1
+        err[b] = e
+        iters[b] = it

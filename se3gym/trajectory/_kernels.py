@@ -1,0 +1,369 @@
+"""Compiled (numba) kernels of the pose sweep, the hot path of integration and refinement.
+
+Why a second home for these formulas (STYLE: one implementation per formula, except where torch's
+per-call cost rules it out): a Magnus-4 sweep of 512 problems x 64 steps is ~150 torch operations
+on (64, 512) planes at 10-25 us each, and a refinement needs several sweeps plus batch
+bookkeeping. Here one compiled loop per problem does a step in registers: the sweep is ~3x faster
+than the torch planes on this 2-core CPU and the Gauss-Newton refinement
+(:mod:`se3gym.generator._refine_kernel`) ~10x. The torch code stays the reference (autograd,
+other devices, ``jacobian="autograd"``); ``tests/trajectory/test_kernels.py`` checks every
+function here against it to rounding, for both sides of each series switch and near pi.
+
+Conventions: float64, per problem, arguments trusted (the torch wrappers check them). Poses are
+(4, 4) arrays ``[[R, d], [0, 1]]``; twists angular first. Kernels over a batch take a half-open
+range ``[lo, hi)`` of problems and release the GIL, so :func:`run` splits a batch over threads.
+
+The coefficient series and switch points are :mod:`se3gym.geometry._series`' (float64 column).
+"""
+from __future__ import annotations
+
+import itertools
+import math
+import os
+import threading
+
+import numpy as np
+
+from se3gym.geometry import _series
+
+try:  # numba is a dependency; without it (or with SE3GYM_KERNELS=torch) the torch paths run
+    import numba
+
+    njit = numba.njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
+    AVAILABLE = True
+except ImportError:  # pragma: no cover - exercised only where numba is missing
+    AVAILABLE = False
+
+    def njit(f):
+        return f
+
+_TORCH_ONLY = os.environ.get("SE3GYM_KERNELS", "").lower() == "torch"
+
+
+def enabled() -> bool:
+    """The compiled kernels are used (numba importable and ``SE3GYM_KERNELS`` is not ``torch``)."""
+    return AVAILABLE and not _TORCH_ONLY
+
+
+def set_enabled(flag: bool) -> bool:
+    """Switch the kernels on or off (tests and benchmarks compare both); returns the old state."""
+    global _TORCH_ONLY
+    old = enabled()
+    _TORCH_ONLY = not flag
+    return old
+
+
+def run(kernel, n: int, *args, threads: int | None = None) -> None:
+    """``kernel(*args, lo, hi)`` over ``[0, n)`` on up to ``threads`` threads (default
+    ``torch.get_num_threads()``), small batches inline. The batch goes in chunks that each thread
+    takes as it comes free: right after a parallel torch operation torch's OpenMP workers spin on
+    the other core for about a millisecond, and a fixed half for a second thread would wait on
+    them (measured: a sweep after a matmul took as long as on one thread)."""
+    if threads is None:
+        import torch
+
+        threads = torch.get_num_threads()
+    k = max(1, min(threads, n // 32))
+    if k == 1:
+        kernel(*args, 0, n)
+        return
+    size = max(16, -(-n // (8 * k)))
+    chunks = itertools.count()  # next() is atomic under the GIL
+    errors: list[BaseException] = []
+
+    def work() -> None:
+        try:
+            while (lo := next(chunks) * size) < n:
+                kernel(*args, lo, min(n, lo + size))
+        except BaseException as exc:  # re-raised in the caller's thread
+            errors.append(exc)
+
+    workers = [threading.Thread(target=work, daemon=True) for _ in range(k - 1)]
+    for w in workers:
+        w.start()
+    work()
+    for w in workers:
+        w.join()
+    if errors:
+        raise errors[0]
+
+
+def _coeffs(kind: str) -> tuple[float, np.ndarray]:
+    """(switch point, Taylor coefficients) of a series in float64."""
+    import torch
+
+    t_s, n = _series.SWITCH[kind][torch.float64]
+    return float(t_s), np.array(_series.TAYLOR[kind][:n], dtype=np.float64)
+
+
+_SINC_S, _SINC_C = _coeffs("sinc")
+_COSC_S, _COSC_C = _coeffs("cosc")
+_SINC3_S, _SINC3_C = _coeffs("sinc3")
+_COSC4_S, _COSC4_C = _coeffs("cosc4")
+_Q3_S, _Q3_C = _coeffs("q3")
+_JINV_S, _JINV_C = _coeffs("jinv")
+_LOGS_S, _LOGS_C = _coeffs("log_scale")
+_LOG_PI = -0.7  # so3.LOG_PI_SWITCH[float64]: below this cos(theta) the axis comes from R + R^T
+_TINY = float(np.finfo(np.float64).tiny)
+
+
+@njit
+def _horner(c, t):
+    s = c[c.shape[0] - 1]
+    for k in range(c.shape[0] - 2, -1, -1):
+        s = s * t + c[k]
+    return s
+
+
+@njit
+def sinc(t):
+    """sin(x)/x at t = x^2."""
+    if t < _SINC_S:
+        return _horner(_SINC_C, t)
+    x = math.sqrt(t)
+    return math.sin(x) / x
+
+
+@njit
+def cosc(t):
+    """(1 - cos x)/x^2 as 2 sin^2(x/2)/x^2 (no cancellation)."""
+    if t < _COSC_S:
+        return _horner(_COSC_C, t)
+    x = math.sqrt(t)
+    h = math.sin(0.5 * x) / x
+    return 2.0 * h * h
+
+
+@njit
+def sinc3(t):
+    """(x - sin x)/x^3."""
+    if t < _SINC3_S:
+        return _horner(_SINC3_C, t)
+    x = math.sqrt(t)
+    return (x - math.sin(x)) / (t * x)
+
+
+@njit
+def cosc4(t):
+    """(x^2 + 2 cos x - 2)/(2 x^4)."""
+    if t < _COSC4_S:
+        return _horner(_COSC4_C, t)
+    s = math.sin(0.5 * math.sqrt(t))
+    return (t - 4.0 * s * s) / (2.0 * t * t)
+
+
+@njit
+def q3(t):
+    """(2x - 3 sin x + x cos x)/(2 x^5)."""
+    if t < _Q3_S:
+        return _horner(_Q3_C, t)
+    x = math.sqrt(t)
+    return (2.0 * x - 3.0 * math.sin(x) + x * math.cos(x)) / (2.0 * t * t * x)
+
+
+@njit
+def jinv(t):
+    """1/x^2 - cot(x/2)/(2x), finite on (0, 2 pi)."""
+    if t < _JINV_S:
+        return _horner(_JINV_C, t)
+    x = math.sqrt(t)
+    h = 0.5 * x
+    return 1.0 / t - math.cos(h) / (2.0 * x * math.sin(h))
+
+
+@njit
+def exp_into(o0, o1, o2, o3, o4, o5, g):
+    """``g[:3, :4] = exp(xi)`` for the twist ``(o0, o1, o2 | o3, o4, o5)``: rows 0-2 of the pose
+    (:func:`se3gym.geometry.se3.exp_planes`)."""
+    t = o0 * o0 + o1 * o1 + o2 * o2
+    A, B, C = sinc(t), cosc(t), sinc3(t)
+    g[0, 0] = 1.0 - B * (o1 * o1 + o2 * o2)
+    g[0, 1] = B * o0 * o1 - A * o2
+    g[0, 2] = B * o0 * o2 + A * o1
+    g[1, 0] = B * o0 * o1 + A * o2
+    g[1, 1] = 1.0 - B * (o0 * o0 + o2 * o2)
+    g[1, 2] = B * o1 * o2 - A * o0
+    g[2, 0] = B * o0 * o2 - A * o1
+    g[2, 1] = B * o1 * o2 + A * o0
+    g[2, 2] = 1.0 - B * (o0 * o0 + o1 * o1)
+    cx, cy, cz = o1 * o5 - o2 * o4, o2 * o3 - o0 * o5, o0 * o4 - o1 * o3  # w x v
+    # V(w) v = v + B w x v + C w x (w x v)
+    g[0, 3] = o3 + B * cx + C * (o1 * cz - o2 * cy)
+    g[1, 3] = o4 + B * cy + C * (o2 * cx - o0 * cz)
+    g[2, 3] = o5 + B * cz + C * (o0 * cy - o1 * cx)
+
+
+@njit
+def log_into(g, out):
+    """``out[:6] = log(g)`` (principal branch), g a (4, 4) pose: :func:`se3gym.geometry.se3.log`."""
+    sx = 0.5 * (g[2, 1] - g[1, 2])
+    sy = 0.5 * (g[0, 2] - g[2, 0])
+    sz = 0.5 * (g[1, 0] - g[0, 1])  # sin(theta) * axis
+    c = min(1.0, max(-1.0, 0.5 * (g[0, 0] + g[1, 1] + g[2, 2] - 1.0)))
+    s2 = sx * sx + sy * sy + sz * sz
+    if c < _LOG_PI:  # near pi the antisymmetric part loses the axis: take it from R + R^T
+        d0, d1, d2 = g[0, 0] - c, g[1, 1] - c, g[2, 2] - c
+        k = 0 if (d0 >= d1 and d0 >= d2) else (1 if d1 >= d2 else 2)
+        dk = d0 if k == 0 else (d1 if k == 1 else d2)
+        q = 1.0 / math.sqrt(max(dk * (1.0 - c), _TINY))
+        ux = (0.5 * (g[0, k] + g[k, 0]) - (c if k == 0 else 0.0)) * q
+        uy = (0.5 * (g[1, k] + g[k, 1]) - (c if k == 1 else 0.0)) * q
+        uz = (0.5 * (g[2, k] + g[k, 2]) - (c if k == 2 else 0.0)) * q
+        if ux * sx + uy * sy + uz * sz < 0.0:
+            ux, uy, uz = -ux, -uy, -uz
+        th = math.atan2(math.sqrt(s2), c)
+        wx, wy, wz = th * ux, th * uy, th * uz
+    else:
+        if s2 < _LOGS_S and c > 0.0:  # theta / sin(theta) as a series in sin^2
+            scale = _horner(_LOGS_C, s2)
+        else:
+            r = math.sqrt(s2)
+            scale = math.atan2(r, c) / r
+        wx, wy, wz = scale * sx, scale * sy, scale * sz
+    dx, dy, dz = g[0, 3], g[1, 3], g[2, 3]
+    D = jinv(wx * wx + wy * wy + wz * wz)
+    ax, ay, az = wy * dz - wz * dy, wz * dx - wx * dz, wx * dy - wy * dx  # w x d
+    bx, by, bz = wy * az - wz * ay, wz * ax - wx * az, wx * ay - wy * ax  # w x (w x d)
+    out[0], out[1], out[2] = wx, wy, wz
+    out[3] = dx - 0.5 * ax + D * bx
+    out[4] = dy - 0.5 * ay + D * by
+    out[5] = dz - 0.5 * az + D * bz
+
+
+@njit
+def _mm3(A, B, C):
+    """``C = A @ B`` for (3, 3) arrays (no BLAS call, no allocation)."""
+    for i in range(3):
+        for j in range(3):
+            C[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+
+
+@njit
+def left_jacobian_into(xi, J, S):
+    """``J = J_l(xi)`` (6, 6): :func:`se3gym.geometry.se3.left_jacobian` (Barfoot's Q block);
+    ``S``: (8, 3, 3) scratch."""
+    w0, w1, w2 = xi[0], xi[1], xi[2]
+    t = w0 * w0 + w1 * w1 + w2 * w2
+    B, C = cosc(t), sinc3(t)
+    c1, c2, c3 = C, cosc4(t), q3(t)
+    P, V, PV, VP, PVP, P2, X, Y = S[0], S[1], S[2], S[3], S[4], S[5], S[6], S[7]
+    P[0, 0], P[0, 1], P[0, 2], P[1, 0], P[1, 1], P[1, 2], P[2, 0], P[2, 1], P[2, 2] = 0.0, -w2, w1, w2, 0.0, -w0, -w1, w0, 0.0
+    V[0, 0], V[0, 1], V[0, 2] = 0.0, -xi[5], xi[4]
+    V[1, 0], V[1, 1], V[1, 2] = xi[5], 0.0, -xi[3]
+    V[2, 0], V[2, 1], V[2, 2] = -xi[4], xi[3], 0.0
+    _mm3(P, V, PV)
+    _mm3(V, P, VP)
+    _mm3(PV, P, PVP)
+    _mm3(P, P, P2)
+    for i in range(3):
+        for j in range(3):
+            Jw = (1.0 if i == j else 0.0) + B * P[i, j] + C * P2[i, j]
+            J[i, j] = Jw
+            J[i, j + 3] = 0.0
+            J[i + 3, j + 3] = Jw
+    _mm3(P2, V, X)  # c2 term: P^2 V + V P^2 - 3 P V P
+    for i in range(3):
+        for j in range(3):
+            J[i + 3, j] = 0.5 * V[i, j] + c1 * (PV[i, j] + VP[i, j] + PVP[i, j]) + c2 * (X[i, j] - 3.0 * PVP[i, j])
+    _mm3(VP, P, X)
+    _mm3(PVP, P, Y)
+    for i in range(3):
+        for j in range(3):
+            J[i + 3, j] += c2 * X[i, j] + c3 * Y[i, j]
+    _mm3(P, PVP, Y)
+    for i in range(3):
+        for j in range(3):
+            J[i + 3, j] += c3 * Y[i, j]
+
+
+@njit
+def solve_into(A, B):
+    """Solve ``A X = B`` in place (X in B; A is overwritten): Gaussian elimination with partial
+    pivoting, for the small dense systems of the refinement (n <= 6)."""
+    n, m = A.shape[0], B.shape[1]
+    for k in range(n):
+        p = k
+        for i in range(k + 1, n):
+            if abs(A[i, k]) > abs(A[p, k]):
+                p = i
+        if p != k:
+            for j in range(n):
+                A[k, j], A[p, j] = A[p, j], A[k, j]
+            for j in range(m):
+                B[k, j], B[p, j] = B[p, j], B[k, j]
+        inv = 1.0 / A[k, k]
+        for i in range(k + 1, n):
+            f = A[i, k] * inv
+            if f != 0.0:
+                for j in range(k + 1, n):
+                    A[i, j] -= f * A[k, j]
+                for j in range(m):
+                    B[i, j] -= f * B[k, j]
+    for k in range(n - 1, -1, -1):
+        inv = 1.0 / A[k, k]
+        for j in range(m):
+            s = B[k, j]
+            for i in range(k + 1, n):
+                s -= A[k, i] * B[i, j]
+            B[k, j] = s * inv
+
+
+@njit
+def grid_into(a, T, VT, every, G, X, S):
+    """Magnus-4 sweep of one problem: normalised coefficients ``a`` (6, n+1), duration ``T``,
+    transposed node powers ``VT`` (n+1, 2 N) (the first Gauss points of all steps, then the second
+    ones: :func:`se3gym.trajectory.integrate._node_powers`); writes the grid poses after every
+    ``every``-th step into ``G`` (N/every + 1, 4, 4) (``G[0] = I``). Scratch: ``X`` (6, 2 N),
+    ``S`` (4, 4)."""
+    m, N2 = VT.shape
+    N = N2 // 2
+    for i in range(6):  # the twists at all nodes; the inner loop runs along the nodes (SIMD)
+        for k in range(N2):
+            X[i, k] = 0.0
+        for j in range(m):
+            aij = a[i, j]
+            for k in range(N2):
+                X[i, k] += aij * VT[j, k]
+    h = T / N
+    hh = 0.5 * h
+    kk = (math.sqrt(3.0) / 12.0) * h * h
+    R00, R01, R02, R10, R11, R12, R20, R21, R22 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
+    d0, d1, d2 = 0.0, 0.0, 0.0
+    for i in range(4):
+        for j in range(4):
+            G[0, i, j] = 1.0 if i == j else 0.0
+    for k in range(N):
+        x0, x1, x2, x3, x4, x5 = X[0, k], X[1, k], X[2, k], X[3, k], X[4, k], X[5, k]
+        y0, y1, y2, y3, y4, y5 = X[0, N + k], X[1, N + k], X[2, N + k], X[3, N + k], X[4, N + k], X[5, N + k]
+        # Omega = h/2 (xi_1 + xi_2) + sqrt(3) h^2 / 12 [xi_1, xi_2], [x, y] = (wx x wy, wx x vy - wy x vx)
+        o0 = hh * (x0 + y0) + kk * (x1 * y2 - x2 * y1)
+        o1 = hh * (x1 + y1) + kk * (x2 * y0 - x0 * y2)
+        o2 = hh * (x2 + y2) + kk * (x0 * y1 - x1 * y0)
+        o3 = hh * (x3 + y3) + kk * ((x1 * y5 - x2 * y4) - (y1 * x5 - y2 * x4))
+        o4 = hh * (x4 + y4) + kk * ((x2 * y3 - x0 * y5) - (y2 * x3 - y0 * x5))
+        o5 = hh * (x5 + y5) + kk * ((x0 * y4 - x1 * y3) - (y0 * x4 - y1 * x3))
+        exp_into(o0, o1, o2, o3, o4, o5, S)
+        s00, s01, s02, e0 = S[0, 0], S[0, 1], S[0, 2], S[0, 3]
+        s10, s11, s12, e1 = S[1, 0], S[1, 1], S[1, 2], S[1, 3]
+        s20, s21, s22, e2 = S[2, 0], S[2, 1], S[2, 2], S[2, 3]
+        d0 += R00 * e0 + R01 * e1 + R02 * e2
+        d1 += R10 * e0 + R11 * e1 + R12 * e2
+        d2 += R20 * e0 + R21 * e1 + R22 * e2
+        R00, R01, R02 = R00 * s00 + R01 * s10 + R02 * s20, R00 * s01 + R01 * s11 + R02 * s21, R00 * s02 + R01 * s12 + R02 * s22
+        R10, R11, R12 = R10 * s00 + R11 * s10 + R12 * s20, R10 * s01 + R11 * s11 + R12 * s21, R10 * s02 + R11 * s12 + R12 * s22
+        R20, R21, R22 = R20 * s00 + R21 * s10 + R22 * s20, R20 * s01 + R21 * s11 + R22 * s21, R20 * s02 + R21 * s12 + R22 * s22
+        if (k + 1) % every == 0:
+            q = (k + 1) // every
+            G[q, 0, 0], G[q, 0, 1], G[q, 0, 2], G[q, 0, 3] = R00, R01, R02, d0
+            G[q, 1, 0], G[q, 1, 1], G[q, 1, 2], G[q, 1, 3] = R10, R11, R12, d1
+            G[q, 2, 0], G[q, 2, 1], G[q, 2, 2], G[q, 2, 3] = R20, R21, R22, d2
+            G[q, 3, 0], G[q, 3, 1], G[q, 3, 2], G[q, 3, 3] = 0.0, 0.0, 0.0, 1.0
+
+
+@njit
+def poses_kernel(a, T, VT, every, G, lo, hi):
+    """:func:`grid_into` for problems ``[lo, hi)``: a (B, 6, n+1), T (B,), G (B, N/every+1, 4, 4)."""
+    X = np.empty((6, VT.shape[1]))
+    S = np.empty((4, 4))
+    for b in range(lo, hi):
+        grid_into(a[b], T[b], VT, every, G[b], X, S)
