@@ -83,6 +83,11 @@ def run(args: argparse.Namespace) -> int:
     def planner(bd, W_):
         return gen.plan(bd, W_, refine=refine)
 
+    from se3gym.generator.refine import warm_up
+
+    compile_s = warm_up()  # the compiled kernels, outside the planning time
+    if compile_s > 1.0:
+        print(f"compiled the planning kernels in {compile_s:.0f} s (first run after an install; cached on disk)")
     t0 = time.perf_counter()
     plan = plan_course(course, planner, W, units, replan_fraction=args.replan, seed=args.seed)
     plan_s = time.perf_counter() - t0
