@@ -12,21 +12,23 @@ from __future__ import annotations
 
 import numpy as np
 
-from se3gym.trajectory._kernels import exp_into, grid_into, left_jacobian_into, log_into, njit, solve_into
+from se3gym.trajectory._kernels import (N_PLANES, exp_into, grid_into, left_jacobian_into, log_into, njit, solve_into,
+                                        twists_into)
 
 
 @njit
-def _residual(a0b, M, cb, T, VT, every, ginv, W, a, G, X, gT, r):
-    """Grid poses of the iterate ``cb`` (6, n_c) into ``G``, its residual ``log(ginv G_T)`` into
-    ``r``; returns ``|r|_W^2``."""
-    m, nc = a0b.shape[1], M.shape[0]
+def _residual(X0, MV, cb, T, every, ginv, W, G, X, P, gT, r):
+    """Grid poses of the iterate ``cb`` (6, n_c) into ``G`` (its node twists ``X = X0 + cb @ MV``:
+    the completion is affine in c), its residual ``log(ginv G_T)`` into ``r``; returns ``|r|_W^2``."""
+    nc, N2 = MV.shape
     for i in range(6):
-        for j in range(m):
-            s = a0b[i, j]
-            for l in range(nc):
-                s += cb[i, l] * M[l, j]
-            a[i, j] = s
-    grid_into(a, T, VT, every, G, X, gT)
+        for k in range(N2):
+            X[i, k] = X0[i, k]
+        for l in range(nc):
+            cil = cb[i, l]
+            for k in range(N2):
+                X[i, k] += cil * MV[l, k]
+    grid_into(X, T, every, G, P)
     Q = G.shape[0] - 1
     for i in range(3):
         for j in range(4):
@@ -100,14 +102,20 @@ def _normal(A, S, K, N):
     for i in range(6):
         for j in range(i):
             K[j, i] = K[i, j]
-    for i in range(6):  # N = A K A^T
+    for k in range(6):  # N = A (K A^T), K A^T into N's storage first
+        for j in range(6):
+            s = 0.0
+            for l in range(6):
+                s += K[k, l] * A[j, l]
+            N[k, j] = s
+    for j in range(6):
+        for k in range(6):
+            K[k, j] = N[k, j]
+    for i in range(6):
         for j in range(6):
             s = 0.0
             for k in range(6):
-                t = 0.0
-                for l in range(6):
-                    t += K[k, l] * A[j, l]
-                s += A[i, k] * t
+                s += A[i, k] * K[k, j]
             N[i, j] = s
 
 
@@ -119,12 +127,14 @@ def gauss_newton_kernel(a0, M, c, T, goal, W, VT, every, wphi, tol, max_iter, mu
     W (B, 6, 6) SPD metrics, VT (n+1, 2 N)
     transposed node powers, wphi (N/every + 1, n_c) Simpson-weighted free basis; writes err (B,)
     final and err0 (B,) initial ``|r|_W^2`` and iters (B,) int64."""
-    m, nc = a0.shape[2], M.shape[0]
+    nc = M.shape[0]
     nq = wphi.shape[0]
-    a = np.empty((6, m))
+    MV = M @ VT  # (n_c, 2 N): a free coefficient's twists at the nodes
+    X0 = np.empty((6, VT.shape[1]))
     G = np.empty((nq, 4, 4))
     Gn = np.empty((nq, 4, 4))
     X = np.empty((6, VT.shape[1]))
+    P = np.empty((N_PLANES, VT.shape[1] // 2))
     gT = np.empty((4, 4))
     ginv = np.zeros((4, 4))
     Winv = np.empty((6, 6))
@@ -157,7 +167,8 @@ def gauss_newton_kernel(a0, M, c, T, goal, W, VT, every, wphi, tol, max_iter, mu
                 Wc[i, j] = W[b, i, j]
                 Winv[i, j] = 1.0 if i == j else 0.0
         solve_into(Wc, Winv)
-        e = _residual(a0[b], M, cb, T[b], VT, every, ginv, W[b], a, G, X, gT, r)
+        twists_into(a0[b], VT, X0)
+        e = _residual(X0, MV, cb, T[b], every, ginv, W[b], G, X, P, gT, r)
         err0[b] = e
         mu = mu0
         it = 0
@@ -182,7 +193,7 @@ def gauss_newton_kernel(a0, M, c, T, goal, W, VT, every, wphi, tol, max_iter, mu
                         s += S[p, col] * z[p]
                     cand[j, l] = cb[j, l] - s
                     cand[j + 3, l] = cb[j + 3, l] - (S[0, col] * z[3] + S[1, col] * z[4] + S[2, col] * z[5])
-            e_new = _residual(a0[b], M, cand, T[b], VT, every, ginv, W[b], a, Gn, X, gT, rn)
+            e_new = _residual(X0, MV, cand, T[b], every, ginv, W[b], Gn, X, P, gT, rn)
             if e_new < e:  # False for NaN
                 cb[:, :] = cand
                 e = e_new

@@ -309,51 +309,113 @@ def solve_into(A, B):
 
 
 @njit
-def grid_into(a, T, VT, every, G, X, S):
-    """Magnus-4 sweep of one problem: normalised coefficients ``a`` (6, n+1), duration ``T``,
-    transposed node powers ``VT`` (n+1, 2 N) (the first Gauss points of all steps, then the second
-    ones: :func:`se3gym.trajectory.integrate._node_powers`); writes the grid poses after every
-    ``every``-th step into ``G`` (N/every + 1, 4, 4) (``G[0] = I``). Scratch: ``X`` (6, 2 N),
-    ``S`` (4, 4)."""
+def _series_plane(c, t, out, n):
+    """``out[:n] = `` the series ``c`` at ``t[:n]`` by Horner's rule, one coefficient at a time over
+    the whole plane (the inner loop runs along the steps: SIMD)."""
+    top = c[c.shape[0] - 1]
+    for k in range(n):
+        out[k] = top
+    for j in range(c.shape[0] - 2, -1, -1):
+        cj = c[j]
+        for k in range(n):
+            out[k] = out[k] * t[k] + cj
+
+
+N_PLANES = 22  # rows of grid_into's step-plane scratch
+
+
+@njit
+def twists_into(a, VT, X):
+    """``X = a @ VT``: the twists (6, 2 N) at all Gauss nodes of normalised coefficients ``a``
+    (6, n+1), ``VT`` (n+1, 2 N) the transposed node powers (the first Gauss points of all steps, then
+    the second ones: :func:`se3gym.trajectory.integrate._node_powers`); the inner loop runs along
+    the nodes (SIMD)."""
     m, N2 = VT.shape
-    N = N2 // 2
-    for i in range(6):  # the twists at all nodes; the inner loop runs along the nodes (SIMD)
+    for i in range(6):
         for k in range(N2):
             X[i, k] = 0.0
         for j in range(m):
             aij = a[i, j]
             for k in range(N2):
                 X[i, k] += aij * VT[j, k]
+
+
+@njit
+def grid_into(X, T, every, G, P):
+    """Magnus-4 sweep of one problem from its twists ``X`` (6, 2 N) at the Gauss nodes
+    (:func:`twists_into`) and duration ``T``: writes the grid poses after every ``every``-th step
+    into ``G`` (N/every + 1, 4, 4) (``G[0] = I``). ``P``: (N_PLANES, N) scratch.
+
+    The increments and their exponentials do not depend on each other, so they are computed for
+    all steps at once, each quantity a plane along the steps (loops the compiler vectorises); only
+    the running product is sequential."""
+    N = X.shape[1] // 2
     h = T / N
     hh = 0.5 * h
     kk = (math.sqrt(3.0) / 12.0) * h * h
+    o0, o1, o2, o3, o4, o5, t = P[0], P[1], P[2], P[3], P[4], P[5], P[6]
+    tmax = 0.0
+    for k in range(N):
+        # Omega = h/2 (xi_1 + xi_2) + sqrt(3) h^2 / 12 [xi_1, xi_2], [x, y] = (wx x wy, wx x vy - wy x vx)
+        x0, x1, x2, x3, x4, x5 = X[0, k], X[1, k], X[2, k], X[3, k], X[4, k], X[5, k]
+        y0, y1, y2, y3, y4, y5 = X[0, N + k], X[1, N + k], X[2, N + k], X[3, N + k], X[4, N + k], X[5, N + k]
+        w0 = hh * (x0 + y0) + kk * (x1 * y2 - x2 * y1)
+        w1 = hh * (x1 + y1) + kk * (x2 * y0 - x0 * y2)
+        w2 = hh * (x2 + y2) + kk * (x0 * y1 - x1 * y0)
+        o0[k], o1[k], o2[k] = w0, w1, w2
+        o3[k] = hh * (x3 + y3) + kk * ((x1 * y5 - x2 * y4) - (y1 * x5 - y2 * x4))
+        o4[k] = hh * (x4 + y4) + kk * ((x2 * y3 - x0 * y5) - (y2 * x3 - y0 * x5))
+        o5[k] = hh * (x5 + y5) + kk * ((x0 * y4 - x1 * y3) - (y0 * x4 - y1 * x3))
+        tk = w0 * w0 + w1 * w1 + w2 * w2
+        t[k] = tk
+        tmax = max(tmax, tk)
+    A, B, C = P[7], P[8], P[9]
+    if tmax < _SINC_S and tmax < _COSC_S and tmax < _SINC3_S:  # every step on the series side
+        _series_plane(_SINC_C, t, A, N)
+        _series_plane(_COSC_C, t, B, N)
+        _series_plane(_SINC3_C, t, C, N)
+    else:
+        for k in range(N):
+            A[k], B[k], C[k] = sinc(t[k]), cosc(t[k]), sinc3(t[k])
+    s00, s01, s02, s10, s11, s12, s20, s21, s22 = P[10], P[11], P[12], P[13], P[14], P[15], P[16], P[17], P[18]
+    e0, e1, e2 = P[19], P[20], P[21]
+    for k in range(N):  # exp(Omega_k): R = I + A hat(w) + B hat(w)^2, d = v + B w x v + C w x (w x v)
+        w0, w1, w2, v0, v1, v2 = o0[k], o1[k], o2[k], o3[k], o4[k], o5[k]
+        Ak, Bk, Ck = A[k], B[k], C[k]
+        s00[k] = 1.0 - Bk * (w1 * w1 + w2 * w2)
+        s01[k] = Bk * w0 * w1 - Ak * w2
+        s02[k] = Bk * w0 * w2 + Ak * w1
+        s10[k] = Bk * w0 * w1 + Ak * w2
+        s11[k] = 1.0 - Bk * (w0 * w0 + w2 * w2)
+        s12[k] = Bk * w1 * w2 - Ak * w0
+        s20[k] = Bk * w0 * w2 - Ak * w1
+        s21[k] = Bk * w1 * w2 + Ak * w0
+        s22[k] = 1.0 - Bk * (w0 * w0 + w1 * w1)
+        cx, cy, cz = w1 * v2 - w2 * v1, w2 * v0 - w0 * v2, w0 * v1 - w1 * v0
+        e0[k] = v0 + Bk * cx + Ck * (w1 * cz - w2 * cy)
+        e1[k] = v1 + Bk * cy + Ck * (w2 * cx - w0 * cz)
+        e2[k] = v2 + Bk * cz + Ck * (w0 * cy - w1 * cx)
     R00, R01, R02, R10, R11, R12, R20, R21, R22 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
     d0, d1, d2 = 0.0, 0.0, 0.0
     for i in range(4):
         for j in range(4):
             G[0, i, j] = 1.0 if i == j else 0.0
-    for k in range(N):
-        x0, x1, x2, x3, x4, x5 = X[0, k], X[1, k], X[2, k], X[3, k], X[4, k], X[5, k]
-        y0, y1, y2, y3, y4, y5 = X[0, N + k], X[1, N + k], X[2, N + k], X[3, N + k], X[4, N + k], X[5, N + k]
-        # Omega = h/2 (xi_1 + xi_2) + sqrt(3) h^2 / 12 [xi_1, xi_2], [x, y] = (wx x wy, wx x vy - wy x vx)
-        o0 = hh * (x0 + y0) + kk * (x1 * y2 - x2 * y1)
-        o1 = hh * (x1 + y1) + kk * (x2 * y0 - x0 * y2)
-        o2 = hh * (x2 + y2) + kk * (x0 * y1 - x1 * y0)
-        o3 = hh * (x3 + y3) + kk * ((x1 * y5 - x2 * y4) - (y1 * x5 - y2 * x4))
-        o4 = hh * (x4 + y4) + kk * ((x2 * y3 - x0 * y5) - (y2 * x3 - y0 * x5))
-        o5 = hh * (x5 + y5) + kk * ((x0 * y4 - x1 * y3) - (y0 * x4 - y1 * x3))
-        exp_into(o0, o1, o2, o3, o4, o5, S)
-        s00, s01, s02, e0 = S[0, 0], S[0, 1], S[0, 2], S[0, 3]
-        s10, s11, s12, e1 = S[1, 0], S[1, 1], S[1, 2], S[1, 3]
-        s20, s21, s22, e2 = S[2, 0], S[2, 1], S[2, 2], S[2, 3]
-        d0 += R00 * e0 + R01 * e1 + R02 * e2
-        d1 += R10 * e0 + R11 * e1 + R12 * e2
-        d2 += R20 * e0 + R21 * e1 + R22 * e2
-        R00, R01, R02 = R00 * s00 + R01 * s10 + R02 * s20, R00 * s01 + R01 * s11 + R02 * s21, R00 * s02 + R01 * s12 + R02 * s22
-        R10, R11, R12 = R10 * s00 + R11 * s10 + R12 * s20, R10 * s01 + R11 * s11 + R12 * s21, R10 * s02 + R11 * s12 + R12 * s22
-        R20, R21, R22 = R20 * s00 + R21 * s10 + R22 * s20, R20 * s01 + R21 * s11 + R22 * s21, R20 * s02 + R21 * s12 + R22 * s22
-        if (k + 1) % every == 0:
-            q = (k + 1) // every
+    q = 0
+    left = every
+    for k in range(N):  # the running product g_(k+1) = g_k exp(Omega_k)
+        d0 += R00 * e0[k] + R01 * e1[k] + R02 * e2[k]
+        d1 += R10 * e0[k] + R11 * e1[k] + R12 * e2[k]
+        d2 += R20 * e0[k] + R21 * e1[k] + R22 * e2[k]
+        a00, a01, a02 = s00[k], s01[k], s02[k]
+        a10, a11, a12 = s10[k], s11[k], s12[k]
+        a20, a21, a22 = s20[k], s21[k], s22[k]
+        R00, R01, R02 = R00 * a00 + R01 * a10 + R02 * a20, R00 * a01 + R01 * a11 + R02 * a21, R00 * a02 + R01 * a12 + R02 * a22
+        R10, R11, R12 = R10 * a00 + R11 * a10 + R12 * a20, R10 * a01 + R11 * a11 + R12 * a21, R10 * a02 + R11 * a12 + R12 * a22
+        R20, R21, R22 = R20 * a00 + R21 * a10 + R22 * a20, R20 * a01 + R21 * a11 + R22 * a21, R20 * a02 + R21 * a12 + R22 * a22
+        left -= 1
+        if left == 0:
+            left = every
+            q += 1
             G[q, 0, 0], G[q, 0, 1], G[q, 0, 2], G[q, 0, 3] = R00, R01, R02, d0
             G[q, 1, 0], G[q, 1, 1], G[q, 1, 2], G[q, 1, 3] = R10, R11, R12, d1
             G[q, 2, 0], G[q, 2, 1], G[q, 2, 2], G[q, 2, 3] = R20, R21, R22, d2
@@ -364,6 +426,7 @@ def grid_into(a, T, VT, every, G, X, S):
 def poses_kernel(a, T, VT, every, G, lo, hi):
     """:func:`grid_into` for problems ``[lo, hi)``: a (B, 6, n+1), T (B,), G (B, N/every+1, 4, 4)."""
     X = np.empty((6, VT.shape[1]))
-    S = np.empty((4, 4))
+    P = np.empty((N_PLANES, VT.shape[1] // 2))
     for b in range(lo, hi):
-        grid_into(a[b], T[b], VT, every, G[b], X, S)
+        twists_into(a[b], VT, X)
+        grid_into(X, T[b], every, G[b], P)
