@@ -3,11 +3,14 @@
 Why a second home for these formulas (STYLE: one implementation per formula, except where torch's
 per-call cost rules it out): a Magnus-4 sweep of 512 problems x 64 steps is ~150 torch operations
 on (64, 512) planes at 10-25 us each, and a refinement needs several sweeps plus batch
-bookkeeping. Here one compiled loop per problem does a step in registers: the sweep is ~3x faster
-than the torch planes on this 2-core CPU and the Gauss-Newton refinement
-(:mod:`se3gym.generator._refine_kernel`) ~10x. The torch code stays the reference (autograd,
-other devices, ``jacobian="autograd"``); ``tests/trajectory/test_kernels.py`` checks every
-function here against it to rounding, for both sides of each series switch and near pi.
+bookkeeping. Here one compiled loop per problem computes its increments and exponentials as
+planes along the steps (vectorised loops) and then the running product: on this 2-core CPU the
+poses of a 512 batch take ~1.5 ms instead of ~3.9 ms and the Gauss-Newton refinement
+(:mod:`se3gym.generator._refine_kernel`) to 1e-6 ~4 ms instead of ~23 ms (``se3gym bench
+generator``, whose ``_torch`` rows time the torch paths in the same run). The torch code stays the
+reference (autograd, other devices, ``jacobian="autograd"``, ``SE3GYM_KERNELS=torch``);
+``tests/trajectory/test_kernels.py`` checks every function here against it to rounding, for both
+sides of each series switch and near pi.
 
 Conventions: float64, per problem, arguments trusted (the torch wrappers check them). Poses are
 (4, 4) arrays ``[[R, d], [0, 1]]``; twists angular first. Kernels over a batch take a half-open
