@@ -30,7 +30,7 @@ from se3gym.geometry import metrics, se3
 from se3gym.generator.network import N_FEATURES, NetworkConfig, TrajectoryNet
 from se3gym.generator.prior import flat_free, flat_free_and_part, homogeneous, inverse_softplus
 from se3gym.solvers.report import Limits
-from se3gym.trajectory import T_EPS, Boundary, TwistPolynomial, complete_coefficients, duration, n_free
+from se3gym.trajectory import T_EPS, Boundary, TwistPolynomial, _kernels, complete_coefficients, duration, n_free
 
 VARIANTS = ("hard", "start", "soft")
 
@@ -133,7 +133,8 @@ def features(boundary: Boundary, W: Tensor, delta: float = 1e-6, g_rel: Tensor |
     g = boundary.relative() if g_rel is None else g_rel
     batch = torch.broadcast_shapes(boundary.shape, W.shape[:-2])
     g = g.expand(batch + (4, 4))
-    parts = [g[..., :3, :2].reshape(batch + (6,)), g[..., :3, 3], se3.log(g, check=False)]
+    log_g = _kernels.log_poses(g)  # the compiled log where it serves (~20x faster for a few poses)
+    parts = [g[..., :3, :2].reshape(batch + (6,)), g[..., :3, 3], se3.log(g, check=False) if log_g is None else log_g]
     parts += [x.expand(batch + (6,)) for x in (boundary.xi0, boundary.xiT, boundary.dxi0, boundary.dxiT)]
     parts.append(metrics.embed(W, delta).expand(batch + (21,)))
     return torch.cat(parts, -1)

@@ -108,16 +108,37 @@ def distribution_flags(gen, boundary: Boundary, W: Tensor, feats: Tensor | None 
     lo, hi = gen.feat_lo.to(f), gen.feat_hi.to(f)
     span = torch.where(torch.isfinite(hi - lo), hi - lo, torch.zeros_like(lo))
     outside = (f < lo - cfg.feature_margin * span) | (f > hi + cfg.feature_margin * span)
-    flags = {name: outside[..., sl].any(-1) for name, sl in _GROUPS.items()}
+    # a group is flagged where any of its features is outside: one product with the group indicator
+    groups = (outside.to(f.dtype) @ _group_matrix(f.dtype, f.device)) > 0
+    flags = dict(zip(_GROUPS, groups.unbind(-1)))
     batch = f.shape[:-1]
-    rates = torch.zeros(batch, dtype=torch.bool, device=f.device)
-    lim = cfg.limits
-    for order, pair in enumerate(((boundary.xi0, boundary.xiT), (boundary.dxi0, boundary.dxiT))[: max(cfg.s - 1, 0)]):
-        for x in pair:
-            rates = rates | (lim.normalized_rates(x, order) > 1.0 + BOUNDARY_SLACK).any(-1).expand(batch)
+    n_orders = min(max(cfg.s - 1, 0), 2)  # twists (s >= 2), their derivatives (s = 3)
+    if n_orders:  # all boundary vectors of the orders used at once: (..., 2 n, 2) |omega|, |v| over their bounds
+        lim = cfg.limits
+        vecs = (boundary.xi0, boundary.xiT, boundary.dxi0, boundary.dxiT)[: 2 * n_orders]
+        X = torch.stack(torch.broadcast_tensors(*vecs), -2).unflatten(-1, (2, 3)).norm(dim=-1)
+        bounds = torch.tensor([lim.bounds(k) for k in range(n_orders) for _ in (0, 1)], dtype=X.dtype, device=X.device)
+        rates = (X / bounds > 1.0 + BOUNDARY_SLACK).flatten(-2).any(-1).expand(batch)
+    else:
+        rates = torch.zeros(batch, dtype=torch.bool, device=f.device)
     flags["boundary_rates"] = rates
     flags["metric_condition"] = (metrics.condition_number(W) > cfg.max_condition).expand(batch)
     return flags
+
+
+_GROUP_MATRIX: dict = {}
+
+
+def _group_matrix(dtype: torch.dtype, device) -> Tensor:
+    """(N_FEATURES, n_groups) 0/1 indicator of :data:`_GROUPS` (cached)."""
+    key = (dtype, device)
+    if key not in _GROUP_MATRIX:
+        n = max(sl.stop for sl in _GROUPS.values())
+        M = torch.zeros(n, len(_GROUPS), dtype=dtype, device=device)
+        for j, sl in enumerate(_GROUPS.values()):
+            M[sl, j] = 1.0
+        _GROUP_MATRIX[key] = M
+    return _GROUP_MATRIX[key]
 
 
 def _check(boundary: Boundary, W: Tensor) -> torch.Size:

@@ -91,6 +91,20 @@ def run(kernel, n: int, *args, threads: int | None = None) -> None:
         raise errors[0]
 
 
+def log_poses(g):
+    """``se3.log(g)`` (..., 4, 4) -> (..., 6) by :func:`log_into`, in float64 and rounded to ``g``'s
+    dtype, where the kernels serve the call (on, CPU, no autograd or functorch transform sees ``g``);
+    None otherwise (the caller takes the torch log). Arguments trusted (finite poses)."""
+    import torch
+
+    if not (enabled() and g.device.type == "cpu" and _series._plain(g)):
+        return None
+    G = g.detach().reshape(-1, 4, 4).to(torch.float64).contiguous().numpy()
+    out = np.empty((G.shape[0], 6))
+    _log_kernel(G, out)
+    return torch.from_numpy(out).to(g.dtype).reshape(g.shape[:-2] + (6,))
+
+
 def _coeffs(kind: str) -> tuple[float, np.ndarray]:
     """(switch point, Taylor coefficients) of a series in float64."""
     import torch
@@ -433,3 +447,10 @@ def poses_kernel(a, T, VT, every, G, lo, hi):
     for b in range(lo, hi):
         twists_into(a[b], VT, X)
         grid_into(X, T[b], every, G[b], P)
+
+
+@njit
+def _log_kernel(G, out):
+    """:func:`log_into` over a batch: G (B, 4, 4), out (B, 6)."""
+    for b in range(G.shape[0]):
+        log_into(G[b], out[b])
