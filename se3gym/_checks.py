@@ -11,6 +11,15 @@ from torch import Tensor
 FLOAT_DTYPES = (torch.float32, torch.float64)
 
 
+def broadcast_shapes(*shapes) -> torch.Size:
+    """``torch.broadcast_shapes`` with a fast path for equal shapes (the common case: ~0.3 us
+    instead of ~10 us, which adds up in a single small plan). Raises ``RuntimeError`` as torch does."""
+    first = shapes[0]
+    if all(s == first for s in shapes[1:]):
+        return torch.Size(first)
+    return torch.broadcast_shapes(*shapes)
+
+
 def check_tensor(x: object, name: str, trailing: tuple[int, ...] = (), *, finite: bool = True) -> Tensor:
     """Check that ``x`` is a float32/float64 tensor whose trailing dims equal ``trailing``.
 

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
+from se3gym._checks import broadcast_shapes
 from se3gym.geometry import metrics, se3
 from se3gym.generator.network import N_FEATURES, NetworkConfig, TrajectoryNet
 from se3gym.generator.prior import flat_free, flat_free_and_part, homogeneous, inverse_softplus
@@ -131,7 +132,7 @@ def features(boundary: Boundary, W: Tensor, delta: float = 1e-6, g_rel: Tensor |
     ``g_rel``: the relative pose ``boundary.relative()`` if the caller has it.
     """
     g = boundary.relative() if g_rel is None else g_rel
-    batch = torch.broadcast_shapes(boundary.shape, W.shape[:-2])
+    batch = broadcast_shapes(boundary.shape, W.shape[:-2])
     g = g.expand(batch + (4, 4))
     log_g = _kernels.log_poses(g)  # the compiled log where it serves (~20x faster for a few poses)
     parts = [g[..., :3, :2].reshape(batch + (6,)), g[..., :3, 3], se3.log(g, check=False) if log_g is None else log_g]

@@ -83,6 +83,16 @@ class NetworkConfig:
         return asdict(self)
 
 
+def _lin(m: nn.Linear, x: Tensor) -> Tensor:
+    """``m(x)`` without the module call's overhead (a few us, which add up in a single plan)."""
+    return nn.functional.linear(x, m.weight, m.bias)
+
+
+def _norm(m: nn.LayerNorm, x: Tensor) -> Tensor:
+    """``m(x)`` for a LayerNorm, without the module call."""
+    return nn.functional.layer_norm(x, m.normalized_shape, m.weight, m.bias, m.eps)
+
+
 class _FiLMBlock(nn.Module):
     """``act(LayerNorm(gamma(z) * (A h) + beta(z)) + h)``."""
 
@@ -100,7 +110,7 @@ class _FiLMBlock(nn.Module):
     def modulated(self, h: Tensor, film: Tensor) -> Tensor:
         """The block with its FiLM output ``film = self.film(z)`` (..., 2 width) given."""
         gamma, beta = film.chunk(2, dim=-1)
-        return nn.functional.silu(self.norm(torch.addcmul(beta, 1.0 + gamma, self.lin(h))) + h)
+        return nn.functional.silu(_norm(self.norm, torch.addcmul(beta, 1.0 + gamma, _lin(self.lin, h))) + h)
 
 
 class _LowRankBlock(nn.Module):
@@ -187,18 +197,19 @@ class TrajectoryNet(nn.Module):
         b_tok = self._fused("b_tok", [p.bias for p in self.token_proj], torch.cat)  # (n_tok d, N_FEATURES), (n_tok d,)
         tokens = F.linear(x, w_tok, b_tok).unflatten(-1, (len(TOKENS), d)) + self.token_pos  # (B, n_tok, d)
         w_in, b_in = self.attn.in_proj_weight, self.attn.in_proj_bias
-        q = F.linear(self.query(h), w_in[:d], b_in[:d]).unflatten(-1, (nh, d // nh))  # (B, nh, dh)
+        q = F.linear(_lin(self.query, h), w_in[:d], b_in[:d]).unflatten(-1, (nh, d // nh))  # (B, nh, dh)
         k, v = F.linear(tokens, w_in[d:], b_in[d:]).unflatten(-1, (2, nh, d // nh)).unbind(-3)  # (B, n_tok, nh, dh)
         p = torch.softmax(torch.einsum("bhe,bthe->bht", q, k) * (d // nh) ** -0.5, dim=-1)
         att = torch.einsum("bht,bthe->bhe", p, v).flatten(-2)
-        att = self.attn.out_proj(att)
-        return self.attn_norm(h + self.attn_out(att))
+        att = _lin(self.attn.out_proj, att)
+        return _norm(self.attn_norm, h + _lin(self.attn_out, att))
 
     def forward(self, features: Tensor) -> tuple[Tensor, Tensor]:
         batch = features.shape[:-1]
         x = ((features - self.input_shift) / self.input_scale).reshape(-1, N_FEATURES)
-        z = self.metric_enc(x[:, 39:60])
-        h = self.inp(x)
+        enc = self.metric_enc
+        z = _lin(enc[2], nn.functional.silu(_lin(enc[0], x[:, 39:60])))
+        h = _lin(self.inp, x)
         if self.cfg.attention:
             h = self._attend(h, x)
         if self.cfg.cond == "film":  # every block's FiLM from one layer
@@ -211,7 +222,8 @@ class TrajectoryNet(nn.Module):
             for blk in self.blocks:
                 h = blk(h, z)
         if self.cfg.refine_block:
-            h = h + self.refine(h)
-        c_f = self.head_c(h).reshape(*batch, 6, self.cfg.n_out)
-        tau = self.head_tau(h).reshape(batch)
+            ref = self.refine
+            h = h + _lin(ref[3], nn.functional.silu(_lin(ref[1], _norm(ref[0], h))))
+        c_f = _lin(self.head_c, h).reshape(*batch, 6, self.cfg.n_out)
+        tau = _lin(self.head_tau, h).reshape(batch)
         return c_f, tau

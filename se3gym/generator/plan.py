@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from se3gym._checks import broadcast_shapes
 from se3gym.geometry import metrics, se3
 from se3gym.geometry.metrics import check_metric
 from se3gym.generator.refine import gauss_newton
@@ -148,7 +149,7 @@ def _check(boundary: Boundary, W: Tensor) -> torch.Size:
     if W.dtype != boundary.dtype:
         raise ValueError(f"W has dtype {W.dtype} but the boundary has {boundary.dtype}")
     try:
-        return torch.broadcast_shapes(boundary.shape, W.shape[:-2])
+        return broadcast_shapes(boundary.shape, W.shape[:-2])
     except RuntimeError:
         raise ValueError(f"boundary batch {tuple(boundary.shape)} and W {tuple(W.shape)} do not broadcast") from None
 
@@ -366,7 +367,8 @@ class Proposal:
         c = self.c if dc is None else self.c + torch.as_tensor(dc).to(self.c)
         tau = self.tau + dtau
         T = duration(tau, T_EPS, self.gen.cfg.limits.T_max)
-        return TwistPolynomial.from_normalized(self.gen.coefficients(c, self.boundary, T, self.log_g), T)
+        a = self.gen.coefficients(c, self.boundary, T, self.log_g)
+        return TwistPolynomial._trusted(a, T.expand(a.shape[:-2]))
 
 
 @torch.no_grad()

@@ -6,7 +6,7 @@ from dataclasses import dataclass, fields
 import torch
 from torch import Tensor
 
-from se3gym._checks import check_tensor
+from se3gym._checks import broadcast_shapes, check_tensor
 from se3gym.geometry import se3
 
 _TWISTS = ("xi0", "xiT", "dxi0", "dxiT")
@@ -67,7 +67,7 @@ class Boundary:
     @property
     def shape(self) -> torch.Size:
         """Broadcast batch shape of all fields."""
-        return torch.broadcast_shapes(self.g0.shape[:-2], self.gT.shape[:-2],
+        return broadcast_shapes(self.g0.shape[:-2], self.gT.shape[:-2],
                                       *(getattr(self, n).shape[:-1] for n in _TWISTS))
 
     @property

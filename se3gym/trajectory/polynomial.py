@@ -13,7 +13,7 @@ import weakref
 import torch
 from torch import Tensor
 
-from se3gym._checks import check_positive, check_tensor
+from se3gym._checks import broadcast_shapes, check_positive, check_tensor
 from se3gym.geometry.metrics import check_metric
 from se3gym.trajectory import integrate, jets
 
@@ -66,6 +66,15 @@ class TwistPolynomial:
         obj._set(a, T)
         return obj
 
+    @classmethod
+    def _trusted(cls, a: Tensor, T: Tensor) -> "TwistPolynomial":
+        """:meth:`from_normalized` for coefficients the library built itself: ``a`` (..., 6, n+1)
+        and ``T`` (...) of the same batch shape and dtype, without the checks (they cost more than a
+        small plan; a non-finite plan is reported by the caller, e.g. ``PlanInfo.finite``)."""
+        obj = cls.__new__(cls)
+        obj._set(a, T)
+        return obj
+
     @staticmethod
     def _validate(a: Tensor, T: Tensor | float, name: str) -> tuple[Tensor, Tensor]:
         check_tensor(a, name)
@@ -76,7 +85,7 @@ class TwistPolynomial:
             raise ValueError(f"degree must be in 0..{MAX_DEGREE}, got {n} ({name} shape {tuple(a.shape)})")
         T = _as_T(T, a)
         try:
-            shape = torch.broadcast_shapes(a.shape[:-2], T.shape)
+            shape = broadcast_shapes(a.shape[:-2], T.shape)
         except RuntimeError:
             raise ValueError(f"T of shape {tuple(T.shape)} does not broadcast to the batch shape "
                              f"{tuple(a.shape[:-2])}") from None
