@@ -28,10 +28,12 @@ from torch import Tensor, nn
 
 from se3gym._checks import broadcast_shapes
 from se3gym.geometry import metrics, se3
+from se3gym.generator import _feature_kernels
 from se3gym.generator.network import N_FEATURES, NetworkConfig, TrajectoryNet
 from se3gym.generator.prior import flat_free, flat_free_and_part, homogeneous, inverse_softplus
 from se3gym.solvers.report import Limits
-from se3gym.trajectory import T_EPS, Boundary, TwistPolynomial, _kernels, complete_coefficients, duration, n_free
+from se3gym.trajectory import T_EPS, Boundary, TwistPolynomial, _kernels, complete_coefficients, n_free
+from se3gym.trajectory.completion import _duration
 
 VARIANTS = ("hard", "start", "soft")
 
@@ -124,12 +126,14 @@ class GeneratorConfig:
         return cls.make(network=net, limits=d.pop("limits", None), **d)
 
 
-def features(boundary: Boundary, W: Tensor, delta: float = 1e-6, g_rel: Tensor | None = None) -> Tensor:
+def features(boundary: Boundary, W: Tensor, delta: float = 1e-6, g_rel: Tensor | None = None,
+             embedding: Tensor | None = None) -> Tensor:
     """Network inputs ``(..., N_FEATURES)`` of problems ``boundary`` under metrics ``W``.
 
     Layout (see ``network.TOKENS``): ``R[:, :2]`` row-major (6) and translation (3) of the relative
     pose; ``log(g)`` (6); ``xi0, xiT, dxi0, dxiT`` (24); ``metrics.embed(W, delta)`` (21).
-    ``g_rel``: the relative pose ``boundary.relative()`` if the caller has it.
+    ``g_rel``: the relative pose ``boundary.relative()`` if the caller has it; ``embedding``:
+    ``metrics.embed(W, delta)`` if the caller has it.
     """
     g = boundary.relative() if g_rel is None else g_rel
     batch = broadcast_shapes(boundary.shape, W.shape[:-2])
@@ -137,7 +141,8 @@ def features(boundary: Boundary, W: Tensor, delta: float = 1e-6, g_rel: Tensor |
     log_g = _kernels.log_poses(g)  # the compiled log where it serves (~20x faster for a few poses)
     parts = [g[..., :3, :2].reshape(batch + (6,)), g[..., :3, 3], se3.log(g, check=False) if log_g is None else log_g]
     parts += [x.expand(batch + (6,)) for x in (boundary.xi0, boundary.xiT, boundary.dxi0, boundary.dxiT)]
-    parts.append(metrics.embed(W, delta).expand(batch + (21,)))
+    z = _feature_kernels.embed(W, delta) if embedding is None else embedding  # compiled where it serves
+    parts.append((metrics.embed(W, delta) if z is None else z).expand(batch + (21,)))
     return torch.cat(parts, -1)
 
 
@@ -194,7 +199,7 @@ class Generator(nn.Module):
             tau = inverse_softplus((T_hint - T_EPS).clamp_min(1e-3)) + tau_net
         else:
             tau = tau_net
-        T = duration(tau, T_EPS, lim.T_max)
+        T = _duration(tau, T_EPS, lim.T_max)  # the network's output is not re-checked
         return {"c": self.cfg.c_scale * c_net, "tau": tau, "T": T, "feats": f, "log_g": log_g}
 
     def coefficients(self, c: Tensor, boundary: Boundary, T: Tensor, log_g: Tensor) -> Tensor:

@@ -33,12 +33,14 @@ import torch
 from torch import Tensor
 
 from se3gym._checks import broadcast_shapes
+from se3gym.generator import _feature_kernels
 from se3gym.geometry import metrics, se3
 from se3gym.geometry.metrics import check_metric
 from se3gym.generator.refine import gauss_newton
 from se3gym.solvers.report import BOUNDARY_SLACK
 from se3gym.generator.prior import homogeneous, inverse_softplus
-from se3gym.trajectory import T_EPS, Boundary, TwistPolynomial, duration, pose_error
+from se3gym.trajectory import T_EPS, Boundary, TwistPolynomial, pose_error
+from se3gym.trajectory.completion import _duration
 
 POLISH_ITERATIONS = 60  # most constrained Gauss-Newton steps of refine="energy" | "optimal"
 POLISH_RTOL = 1e-4  # a problem's polish stops when a Gauss-Newton step gains less (relative merit)
@@ -89,7 +91,8 @@ class PlanInfo:
         return int(self.iterations.max()) if self.iterations.numel() else 0
 
 
-def distribution_flags(gen, boundary: Boundary, W: Tensor, feats: Tensor | None = None) -> dict[str, Tensor]:
+def distribution_flags(gen, boundary: Boundary, W: Tensor, feats: Tensor | None = None,
+                       cond: Tensor | None = None) -> dict[str, Tensor]:
     """Per-problem masks of inputs outside the training distribution.
 
     - ``relative_pose``, ``boundary_twists``, ``metric``: a feature of that group lies more than
@@ -97,7 +100,8 @@ def distribution_flags(gen, boundary: Boundary, W: Tensor, feats: Tensor | None 
     - ``boundary_rates``: boundary twist data beyond the dynamic limits (the sampler stays inside);
     - ``metric_condition``: condition number of W above ``cfg.max_condition``.
 
-    ``feats`` may pass precomputed ``model.features(boundary, W)``.
+    ``feats`` may pass precomputed ``model.features(boundary, W)``, ``cond`` precomputed
+    ``metrics.condition_number(W)``.
 
     Returns:
         dict of (...) bool tensors (batch = broadcast of boundary and W).
@@ -106,50 +110,59 @@ def distribution_flags(gen, boundary: Boundary, W: Tensor, feats: Tensor | None 
 
     cfg = gen.cfg
     f = features(boundary, W, cfg.embed_delta) if feats is None else feats
-    lo, hi = gen.feat_lo.to(f), gen.feat_hi.to(f)
-    span = torch.where(torch.isfinite(hi - lo), hi - lo, torch.zeros_like(lo))
-    outside = (f < lo - cfg.feature_margin * span) | (f > hi + cfg.feature_margin * span)
+    lo, hi, groups_of, bounds = _flag_tables(gen, f.dtype, f.device)
+    outside = (f < lo) | (f > hi)
     # a group is flagged where any of its features is outside: one product with the group indicator
-    groups = (outside.to(f.dtype) @ _group_matrix(f.dtype, f.device)) > 0
+    groups = (outside.to(f.dtype) @ groups_of) > 0
     flags = dict(zip(_GROUPS, groups.unbind(-1)))
     batch = f.shape[:-1]
     n_orders = min(max(cfg.s - 1, 0), 2)  # twists (s >= 2), their derivatives (s = 3)
     if n_orders:  # all boundary vectors of the orders used at once: (..., 2 n, 2) |omega|, |v| over their bounds
-        lim = cfg.limits
         vecs = (boundary.xi0, boundary.xiT, boundary.dxi0, boundary.dxiT)[: 2 * n_orders]
         X = torch.stack(torch.broadcast_tensors(*vecs), -2).unflatten(-1, (2, 3)).norm(dim=-1)
-        bounds = torch.tensor([lim.bounds(k) for k in range(n_orders) for _ in (0, 1)], dtype=X.dtype, device=X.device)
-        rates = (X / bounds > 1.0 + BOUNDARY_SLACK).flatten(-2).any(-1).expand(batch)
+        rates = (X / bounds[: 2 * n_orders] > 1.0 + BOUNDARY_SLACK).flatten(-2).any(-1).expand(batch)
     else:
         rates = torch.zeros(batch, dtype=torch.bool, device=f.device)
     flags["boundary_rates"] = rates
-    flags["metric_condition"] = (metrics.condition_number(W) > cfg.max_condition).expand(batch)
+    if cond is None:
+        cond = _feature_kernels.condition_number(W)
+    flags["metric_condition"] = ((metrics.condition_number(W) if cond is None else cond) > cfg.max_condition).expand(batch)
     return flags
 
 
-_GROUP_MATRIX: dict = {}
-
-
-def _group_matrix(dtype: torch.dtype, device) -> Tensor:
-    """(N_FEATURES, n_groups) 0/1 indicator of :data:`_GROUPS` (cached)."""
-    key = (dtype, device)
-    if key not in _GROUP_MATRIX:
-        n = max(sl.stop for sl in _GROUPS.values())
-        M = torch.zeros(n, len(_GROUPS), dtype=dtype, device=device)
+def _flag_tables(gen, dtype: torch.dtype, device) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``(lo, hi, groups, bounds)`` of :func:`distribution_flags`, cached on the generator (rebuilt
+    when its input statistics change): the feature range widened by ``cfg.feature_margin`` of its
+    span (an infinite span widens nothing), the (N_FEATURES, n_groups) 0/1 group indicator, and
+    the (4, 2) (angular, linear) bounds of ``xi0, xiT, dxi0, dxiT``."""
+    cfg = gen.cfg
+    key = (gen.feat_lo._version, gen.feat_hi._version, gen.feat_lo.data_ptr(), gen.feat_hi.data_ptr(), dtype, device)
+    hit = getattr(gen, "_flag_cache", None)
+    if hit is None or hit[0] != key or hit[2] is not cfg:
+        lo, hi = gen.feat_lo.to(dtype=dtype, device=device), gen.feat_hi.to(dtype=dtype, device=device)
+        span = torch.where(torch.isfinite(hi - lo), hi - lo, torch.zeros_like(lo))
+        groups = torch.zeros(len(lo), len(_GROUPS), dtype=dtype, device=device)
         for j, sl in enumerate(_GROUPS.values()):
-            M[sl, j] = 1.0
-        _GROUP_MATRIX[key] = M
-    return _GROUP_MATRIX[key]
+            groups[sl, j] = 1.0
+        bounds = torch.tensor([cfg.limits.bounds(k) for k in (0, 0, 1, 1)], dtype=dtype, device=device)
+        hit = (key, (lo - cfg.feature_margin * span, hi + cfg.feature_margin * span, groups, bounds), cfg)
+        gen._flag_cache = hit
+    return hit[1]
 
 
-def _check(boundary: Boundary, W: Tensor) -> torch.Size:
+def _check(boundary: Boundary, W: Tensor, delta: float | None = None) -> tuple[torch.Size, tuple | None]:
+    """The broadcast batch of a planning call's inputs, after checking them; with ``delta`` also the
+    metric embedding and condition numbers where the compiled pass serves (``(z, cond)``, batch of
+    ``W``; else None)."""
     if not isinstance(boundary, Boundary):
         raise ValueError(f"boundary must be a se3gym.trajectory.Boundary, got {type(boundary).__name__}")
-    check_metric(W)
+    summary = None if delta is None else _feature_kernels.metric_summary(W, delta)
+    if summary is None:
+        check_metric(W)
     if W.dtype != boundary.dtype:
         raise ValueError(f"W has dtype {W.dtype} but the boundary has {boundary.dtype}")
     try:
-        return broadcast_shapes(boundary.shape, W.shape[:-2])
+        return broadcast_shapes(boundary.shape, W.shape[:-2]), summary
     except RuntimeError:
         raise ValueError(f"boundary batch {tuple(boundary.shape)} and W {tuple(W.shape)} do not broadcast") from None
 
@@ -195,9 +208,7 @@ def plan(gen, boundary: Boundary, W: Tensor, refine: bool | str = False, return_
 
 def _warn_ood(flags: dict, batch: torch.Size, device, warn: bool) -> Tensor:
     """The union of the distribution flags; an :class:`OutOfDistributionWarning` if any is set."""
-    ood = torch.zeros(batch, dtype=torch.bool, device=device)
-    for m in flags.values():
-        ood = ood | m
+    ood = torch.stack(list(flags.values())).any(0) if flags else torch.zeros(batch, dtype=torch.bool, device=device)
     if warn and bool(ood.any()):
         names = [k for k, m in flags.items() if bool(m.any())]
         warnings.warn(f"{int(ood.sum())} of {ood.numel()} problems lie outside the generator's training "
@@ -358,7 +369,7 @@ class Proposal:
     @property
     def T(self) -> Tensor:
         """(...) durations [s]."""
-        return duration(self.tau, T_EPS, self.gen.cfg.limits.T_max)
+        return _duration(self.tau, T_EPS, self.gen.cfg.limits.T_max)
 
     @torch.no_grad()
     def plan(self, dc: Tensor | None = None, dtau: Tensor | float = 0.0) -> TwistPolynomial:
@@ -366,7 +377,7 @@ class Proposal:
         the coefficients and ``dtau`` on the raw duration; boundary twist data stay exact."""
         c = self.c if dc is None else self.c + torch.as_tensor(dc).to(self.c)
         tau = self.tau + dtau
-        T = duration(tau, T_EPS, self.gen.cfg.limits.T_max)
+        T = _duration(tau, T_EPS, self.gen.cfg.limits.T_max)
         a = self.gen.coefficients(c, self.boundary, T, self.log_g)
         return TwistPolynomial._trusted(a, T.expand(a.shape[:-2]))
 
@@ -407,11 +418,14 @@ def _propose(gen, boundary: Boundary, W: Tensor, refine, tol: float, max_iter: i
     n_polish = POLISH_ITERATIONS if polish_iterations is None else polish_iterations
     if not isinstance(n_polish, int) or isinstance(n_polish, bool) or n_polish < 1:
         raise ValueError(f"polish_iterations must be an int >= 1, got {polish_iterations!r}")
-    batch = _check(boundary, W)
+    batch, summary = _check(boundary, W, gen.cfg.embed_delta)
     bd_f, W_f = _flatten(boundary, W, batch)
     g_goal = bd_f.relative()  # (B, 4, 4) the goal from I, used twice below
-    f = features(bd_f, W_f, gen.cfg.embed_delta, g_goal)
-    flags = {k: m.reshape(batch) for k, m in distribution_flags(gen, bd_f, W_f, f).items()}
+    z = cond = None
+    if summary is not None:  # the compiled metric pass: embedding and condition numbers, flattened
+        z, cond = summary[0].expand(batch + (21,)).reshape(-1, 21), summary[1].expand(batch).reshape(-1)
+    f = features(bd_f, W_f, gen.cfg.embed_delta, g_goal, embedding=z)
+    flags = {k: m.reshape(batch) for k, m in distribution_flags(gen, bd_f, W_f, f, cond=cond).items()}
     ood = _warn_ood(flags, batch, W.device, warn)
     out = gen.raw(bd_f, W_f, f, g_goal)
     c, B, info = out["c"], W_f.shape[0], None

@@ -404,10 +404,17 @@ def check_metric(W: object, name: str = "W") -> Tensor:
     Wd = W.detach()
     asym = (Wd - Wd.transpose(-1, -2)).abs().amax((-2, -1))
     scale = Wd.abs().amax((-2, -1)).clamp_min(torch.finfo(W.dtype).tiny)
-    rel = float((asym / scale).max())
-    if rel > SYM_TOL[W.dtype]:
-        raise ValueError(f"{name} is not symmetric (relative asymmetry {rel:.3g} > {SYM_TOL[W.dtype]:g})")
+    metric_error(name, W.dtype, float((asym / scale).max()), None)
     if bool((torch.linalg.cholesky_ex(Wd).info != 0).any()):
-        lam = float(torch.linalg.eigvalsh(0.5 * (Wd + Wd.transpose(-1, -2)))[..., 0].min())
-        raise ValueError(f"{name} is not positive definite (smallest eigenvalue {lam:.3g})")
+        metric_error(name, W.dtype, 0.0, float(torch.linalg.eigvalsh(0.5 * (Wd + Wd.transpose(-1, -2)))[..., 0].min()))
     return W
+
+
+def metric_error(name: str, dtype: torch.dtype, asymmetry: float, smallest_eigenvalue: float | None) -> None:
+    """Raise :func:`check_metric`'s ``ValueError`` for a relative ``asymmetry`` above ``SYM_TOL``
+    or a ``smallest_eigenvalue`` <= 0 (None: not known to fail); nothing otherwise. Shared with the
+    compiled check of small CPU batches (``se3gym.generator._feature_kernels``)."""
+    if asymmetry > SYM_TOL[dtype]:
+        raise ValueError(f"{name} is not symmetric (relative asymmetry {asymmetry:.3g} > {SYM_TOL[dtype]:g})")
+    if smallest_eigenvalue is not None and not smallest_eigenvalue > 0:
+        raise ValueError(f"{name} is not positive definite (smallest eigenvalue {smallest_eigenvalue:.3g})")

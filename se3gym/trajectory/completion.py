@@ -121,6 +121,11 @@ def duration(tau: Tensor, eps: float = T_EPS, T_max: float = T_MAX) -> Tensor:
         raise ValueError(f"eps must be finite and > 0, got {eps}")
     if not (T_max > eps and math.isfinite(T_max)):
         raise ValueError(f"T_max must be finite and > eps={eps}, got {T_max}")
+    return _duration(tau, eps, T_max)
+
+
+def _duration(tau: Tensor, eps: float, T_max: float) -> Tensor:
+    """:func:`duration` with its arguments trusted (the generator's inner calls)."""
     return torch.clamp(F.softplus(tau) + eps, max=T_max)
 
 

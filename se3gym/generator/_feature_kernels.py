@@ -1,0 +1,149 @@
+"""Compiled (numba) metric pass of the generator's inputs, for small CPU batches.
+
+A single plan pays ~2-3 us per torch operation; the metric's validation (``metrics.check_metric``:
+finiteness, symmetry, positive definiteness), its embedding (``metrics.embed``: sym, ridge,
+Cholesky, the lower triangle) and the condition number of the distribution check
+(``metrics.condition_number``: sym, ``eigvalsh``) are ~200 operations together. Here they are one
+call per batch (:func:`metric_summary`): the same definitions (errors raised by
+``metrics.metric_error``, the messages of ``check_metric``; Cholesky of ``(W + W^T)/2 + delta I``,
+its lower triangle in row-major order; ``lambda_max / lambda_min`` of ``(W + W^T)/2``, ``inf``
+where not positive definite), in float64, rounded to the input's dtype. The torch functions stay
+the reference (autograd, other devices, ``SE3GYM_KERNELS=torch``);
+``tests/generator/test_feature_kernels.py`` compares them.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from se3gym.geometry import _series
+from se3gym.trajectory import _kernels
+from se3gym.trajectory._kernels import njit
+
+
+def _serves(W: Tensor) -> bool:
+    return _kernels.enabled() and W.device.type == "cpu" and _series._plain(W)
+
+
+@njit
+def _embed_kernel(W, delta, out):
+    """out (B, 21): vech of the Cholesky factor of sym(W) + delta I; returns False where not PD."""
+    L = np.zeros((6, 6))
+    ok = True
+    for b in range(W.shape[0]):
+        for i in range(6):
+            for j in range(i + 1):
+                s = 0.5 * (W[b, i, j] + W[b, j, i]) + (delta if i == j else 0.0)
+                for k in range(j):
+                    s -= L[i, k] * L[j, k]
+                if i == j:
+                    if not s > 0.0:  # also NaN
+                        ok = False
+                        s = 1.0
+                    L[i, i] = math.sqrt(s)
+                else:
+                    L[i, j] = s / L[j, j]
+        n = 0
+        for i in range(6):
+            for j in range(i + 1):
+                out[b, n] = L[i, j]
+                n += 1
+    return ok
+
+
+@njit
+def _condition_kernel(W, out):
+    """out (B,): lambda_max / lambda_min of sym(W) (inf where lambda_min <= 0)."""
+    S = np.empty((6, 6))
+    for b in range(W.shape[0]):
+        for i in range(6):
+            for j in range(6):
+                S[i, j] = 0.5 * (W[b, i, j] + W[b, j, i])
+        lam = np.linalg.eigvalsh(S)
+        out[b] = lam[5] / lam[0] if lam[0] > 0.0 else np.inf
+
+
+@njit
+def _summary_kernel(W, delta, z, cond):
+    """Per metric of W (B, 6, 6): the embedding into z (B, 21) and the condition number into cond
+    (B,); returns (all finite, largest relative asymmetry, smallest eigenvalue of sym(W))."""
+    S = np.empty((6, 6))
+    L = np.zeros((6, 6))
+    finite, rel_max, lam_min = True, 0.0, np.inf
+    for b in range(W.shape[0]):
+        asym, scale = 0.0, 0.0
+        for i in range(6):
+            for j in range(6):
+                w = W[b, i, j]
+                if not np.isfinite(w):
+                    finite = False
+                asym = max(asym, abs(w - W[b, j, i]))
+                scale = max(scale, abs(w))
+                S[i, j] = 0.5 * (w + W[b, j, i])
+        if not finite:
+            return False, 0.0, 0.0
+        rel_max = max(rel_max, asym / max(scale, 2.2250738585072014e-308))
+        lam = np.linalg.eigvalsh(S)
+        lam_min = min(lam_min, lam[0])
+        cond[b] = lam[5] / lam[0] if lam[0] > 0.0 else np.inf
+        for i in range(6):  # Cholesky of S + delta I (positive definite where lam[0] > 0)
+            for j in range(i + 1):
+                s = S[i, j] + (delta if i == j else 0.0)
+                for k in range(j):
+                    s -= L[i, k] * L[j, k]
+                if i == j:
+                    L[i, i] = math.sqrt(s) if s > 0.0 else np.nan
+                else:
+                    L[i, j] = s / L[j, j]
+        n = 0
+        for i in range(6):
+            for j in range(i + 1):
+                z[b, n] = L[i, j]
+                n += 1
+    return True, rel_max, lam_min
+
+
+def metric_summary(W: Tensor, delta: float, name: str = "W") -> tuple[Tensor, Tensor] | None:
+    """:func:`se3gym.geometry.metrics.check_metric` (the same errors), then ``(embed(W, delta),
+    condition_number(W))`` in one compiled pass where it serves, else None (the caller runs the
+    torch functions). ``W``: a float tensor (..., 6, 6), checked here for that too."""
+    from se3gym._checks import check_tensor
+    from se3gym.geometry.metrics import metric_error
+
+    if not (isinstance(W, Tensor) and W.dim() >= 2 and _serves(W)):
+        return None
+    check_tensor(W, name, (6, 6), finite=False)
+    A = W.detach().reshape(-1, 6, 6).to(torch.float64).contiguous().numpy()
+    z, cond = np.empty((A.shape[0], 21)), np.empty(A.shape[0])
+    finite, rel, lam_min = _summary_kernel(A, float(delta), z, cond)
+    if not finite:
+        raise ValueError(f"{name} contains NaN or Inf")
+    metric_error(name, W.dtype, rel, lam_min if A.shape[0] else None)
+    batch = W.shape[:-2]
+    return (torch.from_numpy(z).to(W.dtype).reshape(batch + (21,)),
+            torch.from_numpy(cond).to(W.dtype).reshape(batch))
+
+
+def embed(W: Tensor, delta: float) -> Tensor | None:
+    """:func:`se3gym.geometry.metrics.embed` by the kernel where it serves (else None); raises the
+    same ``ValueError`` where ``W + delta I`` is not positive definite."""
+    if not _serves(W):
+        return None
+    A = W.detach().reshape(-1, 6, 6).to(torch.float64).contiguous().numpy()
+    out = np.empty((A.shape[0], 21))
+    if not _embed_kernel(A, float(delta), out):
+        raise ValueError("W + delta I is not positive definite; cannot embed")
+    return torch.from_numpy(out).to(W.dtype).reshape(W.shape[:-2] + (21,))
+
+
+def condition_number(W: Tensor) -> Tensor | None:
+    """:func:`se3gym.geometry.metrics.condition_number` by the kernel where it serves (else None)."""
+    if not _serves(W):
+        return None
+    A = W.detach().reshape(-1, 6, 6).to(torch.float64).contiguous().numpy()
+    out = np.empty(A.shape[0])
+    _condition_kernel(A, out)
+    return torch.from_numpy(out).to(W.dtype).reshape(W.shape[:-2])

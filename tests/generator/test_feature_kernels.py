@@ -1,0 +1,72 @@
+"""The compiled metric features (se3gym.generator._feature_kernels) against the torch reference."""
+import pytest
+import torch
+
+from se3gym.generator import _feature_kernels as fk
+from se3gym.geometry import metrics
+from se3gym.trajectory import _kernels
+
+from _gen_helpers import problems, tiny_model
+
+pytestmark = pytest.mark.skipif(not _kernels.AVAILABLE, reason="numba not installed")
+
+
+def _metrics(n, dtype):
+    W = torch.cat([metrics.sample(f, n, generator=torch.Generator().manual_seed(i)) for i, f in
+                   enumerate(("W0", "WH", "WB", "WC", "WCB"))]).to(dtype)
+    return metrics.regularize(W)  # exactly symmetric in its dtype
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_embedding_and_condition_match_torch(dtype):
+    W = _metrics(6, dtype).reshape(5, 6, 6, 6)
+    z, cond = fk.metric_summary(W, 1e-6)
+    tol = dict(rtol=1e-5, atol=1e-6) if dtype == torch.float32 else dict(rtol=1e-10, atol=1e-12)
+    assert z.shape == (5, 6, 21) and cond.shape == (5, 6) and z.dtype == dtype
+    torch.testing.assert_close(z, metrics.embed(W, 1e-6), **tol)
+    torch.testing.assert_close(cond, metrics.condition_number(W), rtol=1e-4 if dtype == torch.float32 else 1e-9, atol=0)
+    torch.testing.assert_close(fk.embed(W, 1e-6), z)
+    torch.testing.assert_close(fk.condition_number(W), cond)
+
+
+@pytest.mark.parametrize("bad, message", [
+    (lambda W: W.index_put((torch.tensor([1]), torch.tensor([0]), torch.tensor([0])), torch.tensor(float("nan"), dtype=W.dtype)), "contains NaN or Inf"),
+    (lambda W: W + torch.triu(torch.ones(6, 6, dtype=W.dtype), 1), "is not symmetric"),
+    (lambda W: -W, "is not positive definite"),
+])
+def test_bad_metrics_get_the_same_errors_as_check_metric(bad, message):
+    W = bad(_metrics(2, torch.float64))
+    with pytest.raises(ValueError, match=message) as ours:
+        fk.metric_summary(W, 1e-6)
+    with pytest.raises(ValueError, match=message) as reference:
+        metrics.check_metric(W)
+    assert str(ours.value).split("(")[0] == str(reference.value).split("(")[0]
+
+
+def test_declines_autograd_and_the_torch_switch():
+    W = _metrics(1, torch.float64)
+    assert fk.metric_summary(W.clone().requires_grad_(True), 1e-6) is None
+    old = _kernels.set_enabled(False)
+    try:
+        assert fk.metric_summary(W, 1e-6) is None and fk.embed(W, 1e-6) is None
+    finally:
+        _kernels.set_enabled(old)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_plans_agree_with_the_torch_path(dtype):
+    """The compiled features/flags change a plan only by rounding; the flags are identical."""
+    gen = tiny_model(perturb=0.02)
+    ps = problems("WCB", "MM", 12, dtype=dtype)
+    poly, info = gen.plan(ps.boundary(), ps.W, return_info=True, warn=False)
+    old = _kernels.set_enabled(False)
+    try:
+        ref, ref_info = gen.plan(ps.boundary(), ps.W, return_info=True, warn=False)
+    finally:
+        _kernels.set_enabled(old)
+    tol = dict(rtol=1e-4, atol=1e-5) if dtype == torch.float32 else dict(rtol=1e-9, atol=1e-10)
+    torch.testing.assert_close(poly.normalized, ref.normalized, **tol)
+    torch.testing.assert_close(poly.T, ref.T, **tol)
+    assert info.flags.keys() == ref_info.flags.keys()
+    for k in info.flags:
+        assert torch.equal(info.flags[k], ref_info.flags[k]), k
