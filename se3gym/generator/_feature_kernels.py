@@ -21,7 +21,7 @@ from torch import Tensor
 
 from se3gym.geometry import _series
 from se3gym.trajectory import _kernels
-from se3gym.trajectory._kernels import njit
+from se3gym.trajectory._kernels import log_into, njit
 
 
 def _serves(W: Tensor) -> bool:
@@ -147,3 +147,75 @@ def condition_number(W: Tensor) -> Tensor | None:
     out = np.empty(A.shape[0])
     _condition_kernel(A, out)
     return torch.from_numpy(out).to(W.dtype).reshape(W.shape[:-2])
+
+
+@njit
+def _inputs_kernel(g0, gT, xi0, xiT, dxi0, dxiT, z, cond, lo, hi, bounds, n_vec, max_cond, rate_max,
+                   single, f, flags, g):
+    """Per problem b: the relative pose ``g0^-1 gT`` into g (B, 4, 4), the 60 features of
+    ``model.features`` into f (B, 60) (rounded to float32 first where ``single``) and the five
+    distribution flags of ``plan.distribution_flags`` into flags (B, 5): relative pose, boundary
+    twists, metric (features outside [lo, hi]), boundary rates (the first ``n_vec`` boundary vectors
+    over ``bounds``), metric condition (``cond > max_cond``)."""
+    w = np.empty(6)
+    for b in range(g0.shape[0]):
+        for i in range(3):
+            for j in range(3):
+                g[b, i, j] = g0[b, 0, i] * gT[b, 0, j] + g0[b, 1, i] * gT[b, 1, j] + g0[b, 2, i] * gT[b, 2, j]
+            g[b, i, 3] = (g0[b, 0, i] * (gT[b, 0, 3] - g0[b, 0, 3]) + g0[b, 1, i] * (gT[b, 1, 3] - g0[b, 1, 3])
+                          + g0[b, 2, i] * (gT[b, 2, 3] - g0[b, 2, 3]))
+        g[b, 3, 0], g[b, 3, 1], g[b, 3, 2], g[b, 3, 3] = 0.0, 0.0, 0.0, 1.0
+        if single:  # the pose as the torch path has it: rounded to float32
+            for i in range(3):
+                for j in range(4):
+                    g[b, i, j] = np.float32(g[b, i, j])
+        log_into(g[b], w)
+        for i in range(3):
+            f[b, 2 * i], f[b, 2 * i + 1], f[b, 6 + i] = g[b, i, 0], g[b, i, 1], g[b, i, 3]
+        for i in range(6):
+            f[b, 9 + i], f[b, 15 + i], f[b, 21 + i] = w[i], xi0[b, i], xiT[b, i]
+            f[b, 27 + i], f[b, 33 + i] = dxi0[b, i], dxiT[b, i]
+        for i in range(21):
+            f[b, 39 + i] = z[b, i]
+        out = np.zeros(3, dtype=np.bool_)
+        for k in range(60):
+            if single:
+                f[b, k] = np.float32(f[b, k])
+            if f[b, k] < lo[k] or f[b, k] > hi[k]:
+                out[0 if k < 15 else (1 if k < 39 else 2)] = True
+        flags[b, 0], flags[b, 1], flags[b, 2] = out[0], out[1], out[2]
+        rates = False
+        for v in range(n_vec):
+            for part in range(2):
+                s = 0.0
+                for i in range(3):
+                    x = f[b, 15 + 6 * v + 3 * part + i]
+                    s += x * x
+                if math.sqrt(s) / bounds[v, part] > rate_max:
+                    rates = True
+        flags[b, 3] = rates
+        flags[b, 4] = cond[b] > max_cond
+
+
+FLAG_NAMES = ("relative_pose", "boundary_twists", "metric", "boundary_rates", "metric_condition")
+
+
+def inputs(gen, bd, W: Tensor, z: Tensor, cond: Tensor, lo: Tensor, hi: Tensor, bounds: Tensor,
+           rate_max: float) -> tuple[Tensor, dict, Tensor] | None:
+    """``(features, flags, g_rel)`` of a flattened batch ``bd`` (B,) in one compiled pass, or None
+    where it does not serve (then ``model.features`` and ``plan.distribution_flags`` run). ``z``,
+    ``cond``: :func:`metric_summary`'s (B, 21) and (B,); ``lo``, ``hi``, ``bounds``: the
+    distribution check's widened feature range and boundary-vector bounds (``plan._flag_tables``)."""
+    if not _serves(W) or not all(_series._plain(getattr(bd, k)) for k in ("g0", "gT", "xi0")):
+        return None
+    f64 = torch.float64
+    arr = [getattr(bd, k).detach().to(f64).contiguous().numpy() for k in ("g0", "gT", "xi0", "xiT", "dxi0", "dxiT")]
+    B = arr[0].shape[0]
+    f, flags, g = np.empty((B, 60)), np.empty((B, 5), dtype=np.bool_), np.empty((B, 4, 4))
+    n_vec = 2 * min(max(gen.cfg.s - 1, 0), 2)
+    _inputs_kernel(*arr, z.detach().to(f64).contiguous().numpy(), cond.detach().to(f64).contiguous().numpy(),
+                   lo.to(f64).numpy(), hi.to(f64).numpy(), bounds.to(f64).contiguous().numpy(), n_vec,
+                   float(gen.cfg.max_condition), float(rate_max), W.dtype == torch.float32, f, flags, g)
+    fl = torch.from_numpy(flags)
+    return (torch.from_numpy(f).to(W.dtype), dict(zip(FLAG_NAMES, fl.unbind(-1))),
+            torch.from_numpy(g).to(W.dtype))

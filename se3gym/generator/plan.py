@@ -420,12 +420,18 @@ def _propose(gen, boundary: Boundary, W: Tensor, refine, tol: float, max_iter: i
         raise ValueError(f"polish_iterations must be an int >= 1, got {polish_iterations!r}")
     batch, summary = _check(boundary, W, gen.cfg.embed_delta)
     bd_f, W_f = _flatten(boundary, W, batch)
-    g_goal = bd_f.relative()  # (B, 4, 4) the goal from I, used twice below
-    z = cond = None
-    if summary is not None:  # the compiled metric pass: embedding and condition numbers, flattened
+    fast = None
+    if summary is not None:  # the compiled passes: metric, then relative pose, features and flags
         z, cond = summary[0].expand(batch + (21,)).reshape(-1, 21), summary[1].expand(batch).reshape(-1)
-    f = features(bd_f, W_f, gen.cfg.embed_delta, g_goal, embedding=z)
-    flags = {k: m.reshape(batch) for k, m in distribution_flags(gen, bd_f, W_f, f, cond=cond).items()}
+        lo, hi, _, bounds = _flag_tables(gen, W.dtype, W.device)
+        fast = _feature_kernels.inputs(gen, bd_f, W_f, z, cond, lo, hi, bounds, 1.0 + BOUNDARY_SLACK)
+    if fast is None:
+        g_goal = bd_f.relative()  # (B, 4, 4) the goal from I, used twice below
+        f = features(bd_f, W_f, gen.cfg.embed_delta, g_goal)
+        flags = distribution_flags(gen, bd_f, W_f, f)
+    else:
+        f, flags, g_goal = fast
+    flags = {k: m.reshape(batch) for k, m in flags.items()}
     ood = _warn_ood(flags, batch, W.device, warn)
     out = gen.raw(bd_f, W_f, f, g_goal)
     c, B, info = out["c"], W_f.shape[0], None

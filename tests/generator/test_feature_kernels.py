@@ -70,3 +70,38 @@ def test_plans_agree_with_the_torch_path(dtype):
     assert info.flags.keys() == ref_info.flags.keys()
     for k in info.flags:
         assert torch.equal(info.flags[k], ref_info.flags[k]), k
+
+
+def test_compiled_inputs_equal_features_and_flags_on_out_of_distribution_problems():
+    """Features to rounding (float64) and every flag identical, with each flag raised somewhere."""
+    from se3gym.generator.model import features
+    from se3gym.generator.plan import BOUNDARY_SLACK, _flag_tables, distribution_flags
+    from se3gym.trajectory import Boundary
+
+    gen = tiny_model(perturb=0.02)
+    ps = problems("WC", "MM", 8)
+    bd = ps.boundary()
+    xi0 = bd.xi0.clone()
+    xi0[0, :3] *= 50.0  # boundary rates far beyond the limits
+    gT = bd.gT.clone()
+    gT[1, :3, 3] += 40.0  # a goal far outside the training range
+    W = ps.W.clone()
+    W[2] = W[2] * torch.diag(torch.tensor([1e4, 1, 1, 1, 1, 1e-2], dtype=W.dtype)).sqrt() @ \
+        torch.diag(torch.tensor([1e4, 1, 1, 1, 1, 1e-2], dtype=W.dtype)).sqrt()  # ill-conditioned
+    W = metrics.regularize(W)
+    bd = Boundary(bd.g0, gT, xi0, bd.xiT, bd.dxi0, bd.dxiT)
+    z, cond = fk.metric_summary(W, gen.cfg.embed_delta)
+    lo, hi, _, bounds = _flag_tables(gen, W.dtype, W.device)
+    f, flags, g = fk.inputs(gen, bd, W, z, cond, lo, hi, bounds, 1.0 + BOUNDARY_SLACK)
+    old = _kernels.set_enabled(False)
+    try:
+        f_ref = features(bd, W, gen.cfg.embed_delta)
+        flags_ref = distribution_flags(gen, bd, W, f_ref)
+    finally:
+        _kernels.set_enabled(old)
+    torch.testing.assert_close(g, bd.relative(), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(f, f_ref, rtol=1e-10, atol=1e-10)
+    assert set(flags) == set(flags_ref)
+    for k in flags:
+        assert torch.equal(flags[k], flags_ref[k]), k
+    assert bool(flags["boundary_rates"][0]) and bool(flags["relative_pose"][1]) and bool(flags["metric_condition"][2])
