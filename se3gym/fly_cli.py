@@ -83,9 +83,9 @@ def run(args: argparse.Namespace) -> int:
     def planner(bd, W_):
         return gen.plan(bd, W_, refine=refine)
 
-    from se3gym.generator.refine import warm_up
+    from se3gym.generator.plan import warm_up
 
-    compile_s = warm_up()  # the compiled kernels, outside the planning time
+    compile_s = warm_up(gen)  # the compiled kernels, outside the planning time
     if compile_s > 1.0:
         print(f"compiled the planning kernels in {compile_s:.0f} s (first run after an install; cached on disk)")
     t0 = time.perf_counter()

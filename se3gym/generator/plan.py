@@ -39,7 +39,7 @@ from se3gym.geometry.metrics import check_metric
 from se3gym.generator.refine import gauss_newton
 from se3gym.solvers.report import BOUNDARY_SLACK
 from se3gym.generator.prior import homogeneous, inverse_softplus
-from se3gym.trajectory import T_EPS, Boundary, TwistPolynomial, pose_error
+from se3gym.trajectory import T_EPS, Boundary, TwistPolynomial, _kernels, pose_error
 from se3gym.trajectory.completion import _duration
 
 POLISH_ITERATIONS = 60  # most constrained Gauss-Newton steps of refine="energy" | "optimal"
@@ -204,6 +204,20 @@ def plan(gen, boundary: Boundary, W: Tensor, refine: bool | str = False, return_
     info.finite = torch.isfinite(poly.normalized).all(-1).all(-1)
     info.time_ms = 1e3 * (time.perf_counter() - t0)
     return poly, info
+
+
+def warm_up(gen) -> float:
+    """Compile the compiled kernels (or load them from numba's disk cache) with one small refined
+    plan of ``gen`` and its poses, so that a timed run does not pay it: ~15 s the first time after an
+    install, ~0.1-0.3 s later. Returns the seconds taken (0 where the kernels are off)."""
+    if not _kernels.enabled():
+        return 0.0
+    t0 = time.perf_counter()
+    dtype = gen.net.input_shift.dtype
+    eye = torch.eye(4, dtype=dtype)[None]
+    goal = se3.exp(torch.tensor([[0.1, 0.0, 0.0, 0.5, 0.0, 0.0]], dtype=dtype))
+    gen.plan(Boundary.rest(eye, goal), torch.eye(6, dtype=dtype)[None], refine=True, warn=False).poses(gen.cfg.n_steps)
+    return time.perf_counter() - t0
 
 
 def _warn_ood(flags: dict, batch: torch.Size, device, warn: bool) -> Tensor:

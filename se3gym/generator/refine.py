@@ -28,7 +28,6 @@ grid poses give the next Jacobian). ``jacobian="autograd"`` takes the exact Jaco
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -131,21 +130,6 @@ def pose_jacobian(a: Tensor, T: Tensor, g_inv: Tensor, n_steps: int, M: Tensor,
     R, d = integrate.pose_planes(poly, n_steps)
     r = _end_residual(R, d, g_inv)
     return r, _jacobian_planes(R, d, r, T, jacobian_grid(M, n_steps) if grid is None else grid)
-
-
-def warm_up() -> float:
-    """Compile the compiled kernels (or load them from numba's disk cache) with a tiny problem, so a
-    timed run does not pay it: ~15 s the first time after an install, ~0.1 s later. Returns the
-    seconds taken (0 where the kernels are off)."""
-    if not _kernels.enabled():
-        return 0.0
-    t0 = time.perf_counter()
-    f64 = torch.float64
-    a0, c0 = torch.zeros(1, 6, 1, dtype=f64), torch.zeros(1, 6, 1, dtype=f64)
-    eye4, eye6 = torch.eye(4, dtype=f64)[None], torch.eye(6, dtype=f64)[None]
-    gauss_newton(a0, torch.eye(1, dtype=f64), c0, torch.ones(1, dtype=f64), eye4, eye6, 4, tol=0.0, max_iter=1)
-    TwistPolynomial.from_normalized(a0, torch.ones(1, dtype=f64)).poses(4)
-    return time.perf_counter() - t0
 
 
 def _compiled(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor, W: Tensor, n_steps: int,

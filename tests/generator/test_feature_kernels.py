@@ -105,3 +105,15 @@ def test_compiled_inputs_equal_features_and_flags_on_out_of_distribution_problem
     for k in flags:
         assert torch.equal(flags[k], flags_ref[k]), k
     assert bool(flags["boundary_rates"][0]) and bool(flags["relative_pose"][1]) and bool(flags["metric_condition"][2])
+
+
+def test_warm_up_compiles_and_reports_its_time():
+    from se3gym.generator.plan import warm_up
+
+    gen = tiny_model()
+    assert warm_up(gen) >= 0.0 and warm_up(gen) < 5.0  # the second call finds the kernels compiled
+    old = _kernels.set_enabled(False)
+    try:
+        assert warm_up(gen) == 0.0
+    finally:
+        _kernels.set_enabled(old)

@@ -120,15 +120,3 @@ def test_compiled_refinement_rejects_a_worse_step_and_stops_at_max_iter():
     assert torch.equal(res.iterations, ref.iterations) and int(res.iterations.max()) == 3
     torch.testing.assert_close(res.c, ref.c, rtol=1e-9, atol=1e-12)
     torch.testing.assert_close(res.pose_error, ref.pose_error, rtol=1e-9, atol=1e-15)
-
-
-def test_warm_up_compiles_and_reports_its_time():
-    from se3gym.generator.refine import warm_up
-
-    t = warm_up()
-    assert t >= 0.0 and warm_up() < 5.0  # the second call finds the kernels compiled
-    old = _kernels.set_enabled(False)
-    try:
-        assert warm_up() == 0.0
-    finally:
-        _kernels.set_enabled(old)
