@@ -29,80 +29,85 @@ def _serves(W: Tensor) -> bool:
 
 
 @njit
+def _sym_into(Wb, S):
+    """``S = (W + W^T) / 2`` of one (6, 6) metric."""
+    for i in range(6):
+        for j in range(6):
+            S[i, j] = 0.5 * (Wb[i, j] + Wb[j, i])
+
+
+@njit
+def _embed_into(S, delta, L, z):
+    """``z`` (21,) = vech of the Cholesky factor ``L`` of ``S + delta I`` (row-major lower
+    triangle); returns False where it is not positive definite."""
+    ok = True
+    for i in range(6):
+        for j in range(i + 1):
+            s = S[i, j] + (delta if i == j else 0.0)
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            if i == j:
+                if not s > 0.0:  # also NaN
+                    ok = False
+                    s = 1.0
+                L[i, i] = math.sqrt(s)
+            else:
+                L[i, j] = s / L[j, j]
+    n = 0
+    for i in range(6):
+        for j in range(i + 1):
+            z[n] = L[i, j]
+            n += 1
+    return ok
+
+
+@njit
+def _condition_of(S):
+    """(smallest eigenvalue, lambda_max / lambda_min) of a symmetric S (inf where lambda_min <= 0)."""
+    lam = np.linalg.eigvalsh(S)
+    return lam[0], (lam[5] / lam[0] if lam[0] > 0.0 else np.inf)
+
+
+@njit
 def _embed_kernel(W, delta, out):
-    """out (B, 21): vech of the Cholesky factor of sym(W) + delta I; returns False where not PD."""
-    L = np.zeros((6, 6))
+    """out (B, 21): the embeddings of W (B, 6, 6); returns False where one is not PD."""
+    S, L = np.empty((6, 6)), np.zeros((6, 6))
     ok = True
     for b in range(W.shape[0]):
-        for i in range(6):
-            for j in range(i + 1):
-                s = 0.5 * (W[b, i, j] + W[b, j, i]) + (delta if i == j else 0.0)
-                for k in range(j):
-                    s -= L[i, k] * L[j, k]
-                if i == j:
-                    if not s > 0.0:  # also NaN
-                        ok = False
-                        s = 1.0
-                    L[i, i] = math.sqrt(s)
-                else:
-                    L[i, j] = s / L[j, j]
-        n = 0
-        for i in range(6):
-            for j in range(i + 1):
-                out[b, n] = L[i, j]
-                n += 1
+        _sym_into(W[b], S)
+        ok = _embed_into(S, delta, L, out[b]) and ok
     return ok
 
 
 @njit
 def _condition_kernel(W, out):
-    """out (B,): lambda_max / lambda_min of sym(W) (inf where lambda_min <= 0)."""
+    """out (B,): the condition numbers of sym(W)."""
     S = np.empty((6, 6))
     for b in range(W.shape[0]):
-        for i in range(6):
-            for j in range(6):
-                S[i, j] = 0.5 * (W[b, i, j] + W[b, j, i])
-        lam = np.linalg.eigvalsh(S)
-        out[b] = lam[5] / lam[0] if lam[0] > 0.0 else np.inf
+        _sym_into(W[b], S)
+        out[b] = _condition_of(S)[1]
 
 
 @njit
 def _summary_kernel(W, delta, z, cond):
     """Per metric of W (B, 6, 6): the embedding into z (B, 21) and the condition number into cond
     (B,); returns (all finite, largest relative asymmetry, smallest eigenvalue of sym(W))."""
-    S = np.empty((6, 6))
-    L = np.zeros((6, 6))
-    finite, rel_max, lam_min = True, 0.0, np.inf
+    S, L = np.empty((6, 6)), np.zeros((6, 6))
+    rel_max, lam_min = 0.0, np.inf
     for b in range(W.shape[0]):
         asym, scale = 0.0, 0.0
         for i in range(6):
             for j in range(6):
                 w = W[b, i, j]
                 if not np.isfinite(w):
-                    finite = False
+                    return False, 0.0, 0.0
                 asym = max(asym, abs(w - W[b, j, i]))
                 scale = max(scale, abs(w))
-                S[i, j] = 0.5 * (w + W[b, j, i])
-        if not finite:
-            return False, 0.0, 0.0
         rel_max = max(rel_max, asym / max(scale, 2.2250738585072014e-308))
-        lam = np.linalg.eigvalsh(S)
-        lam_min = min(lam_min, lam[0])
-        cond[b] = lam[5] / lam[0] if lam[0] > 0.0 else np.inf
-        for i in range(6):  # Cholesky of S + delta I (positive definite where lam[0] > 0)
-            for j in range(i + 1):
-                s = S[i, j] + (delta if i == j else 0.0)
-                for k in range(j):
-                    s -= L[i, k] * L[j, k]
-                if i == j:
-                    L[i, i] = math.sqrt(s) if s > 0.0 else np.nan
-                else:
-                    L[i, j] = s / L[j, j]
-        n = 0
-        for i in range(6):
-            for j in range(i + 1):
-                z[b, n] = L[i, j]
-                n += 1
+        _sym_into(W[b], S)
+        lam0, cond[b] = _condition_of(S)
+        lam_min = min(lam_min, lam0)
+        _embed_into(S, delta, L, z[b])  # positive definite where lam0 > 0 (else the caller raises)
     return True, rel_max, lam_min
 
 
