@@ -113,11 +113,8 @@ def run(args: argparse.Namespace) -> int:
 
     def torch_only(fn):
         def wrapped():
-            old = _kernels.set_enabled(False)
-            try:
+            with _kernels.torch_paths():
                 fn()
-            finally:
-                _kernels.set_enabled(old)
         return wrapped
 
     refine6 = lambda: gen.plan(bd, W, refine=True, tol=1e-6, warn=False).poses(n_steps)  # noqa: E731

@@ -19,13 +19,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from se3gym.geometry import _series
 from se3gym.trajectory import _kernels
 from se3gym.trajectory._kernels import log_into, njit
-
-
-def _serves(W: Tensor) -> bool:
-    return _kernels.enabled() and W.device.type == "cpu" and _series._plain(W)
 
 
 @njit
@@ -118,7 +113,7 @@ def metric_summary(W: Tensor, delta: float, name: str = "W") -> tuple[Tensor, Te
     from se3gym._checks import check_tensor
     from se3gym.geometry.metrics import metric_error
 
-    if not (isinstance(W, Tensor) and W.dim() >= 2 and _serves(W)):
+    if not (isinstance(W, Tensor) and W.dim() >= 2 and _kernels.serves(W)):
         return None
     check_tensor(W, name, (6, 6), finite=False)
     A = W.detach().reshape(-1, 6, 6).to(torch.float64).contiguous().numpy()
@@ -135,7 +130,7 @@ def metric_summary(W: Tensor, delta: float, name: str = "W") -> tuple[Tensor, Te
 def embed(W: Tensor, delta: float) -> Tensor | None:
     """:func:`se3gym.geometry.metrics.embed` by the kernel where it serves (else None); raises the
     same ``ValueError`` where ``W + delta I`` is not positive definite."""
-    if not _serves(W):
+    if not _kernels.serves(W):
         return None
     A = W.detach().reshape(-1, 6, 6).to(torch.float64).contiguous().numpy()
     out = np.empty((A.shape[0], 21))
@@ -146,7 +141,7 @@ def embed(W: Tensor, delta: float) -> Tensor | None:
 
 def condition_number(W: Tensor) -> Tensor | None:
     """:func:`se3gym.geometry.metrics.condition_number` by the kernel where it serves (else None)."""
-    if not _serves(W):
+    if not _kernels.serves(W):
         return None
     A = W.detach().reshape(-1, 6, 6).to(torch.float64).contiguous().numpy()
     out = np.empty(A.shape[0])
@@ -211,7 +206,7 @@ def inputs(gen, bd, W: Tensor, z: Tensor, cond: Tensor, lo: Tensor, hi: Tensor, 
     where it does not serve (then ``model.features`` and ``plan.distribution_flags`` run). ``z``,
     ``cond``: :func:`metric_summary`'s (B, 21) and (B,); ``lo``, ``hi``, ``bounds``: the
     distribution check's widened feature range and boundary-vector bounds (``plan._flag_tables``)."""
-    if not _serves(W) or not all(_series._plain(getattr(bd, k)) for k in ("g0", "gT", "xi0")):
+    if not _kernels.serves(W, *(getattr(bd, k) for k in ("g0", "gT", "xi0", "xiT", "dxi0", "dxiT"))):
         return None
     f64 = torch.float64
     arr = [getattr(bd, k).detach().to(f64).contiguous().numpy() for k in ("g0", "gT", "xi0", "xiT", "dxi0", "dxiT")]

@@ -120,16 +120,15 @@ def _normal(A, S, K, N):
 
 
 @njit
-def gauss_newton_kernel(a0, M, c, T, goal, W, VT, every, wphi, tol, max_iter, mu0,
+def gauss_newton_kernel(a0, MV, c, T, goal, W, VT, every, wphi, tol, max_iter, mu0,
                         err, err0, iters, lo, hi):
-    """Refine problems ``[lo, hi)`` in place: a0 (B, 6, n+1), M (n_c, n+1), c (B, 6, n_c) (start in,
-    result out), T (B,), goal (B, 4, 4) goal poses (re-orthonormalised here, as ``exp(log(goal))``),
-    W (B, 6, 6) SPD metrics, VT (n+1, 2 N)
-    transposed node powers, wphi (N/every + 1, n_c) Simpson-weighted free basis; writes err (B,)
-    final and err0 (B,) initial ``|r|_W^2`` and iters (B,) int64."""
-    nc = M.shape[0]
+    """Refine problems ``[lo, hi)`` in place: a0 (B, 6, n+1), MV (n_c, 2 N) = ``M @ VT`` (a free
+    coefficient's twists at the nodes; ``a = a0 + c M``), c (B, 6, n_c) (start in, result out),
+    T (B,), goal (B, 4, 4) goal poses (re-orthonormalised here, as ``exp(log(goal))``), W (B, 6, 6)
+    SPD metrics, VT (n+1, 2 N) transposed node powers, wphi (N/every + 1, n_c) Simpson-weighted free
+    basis; writes err (B,) final and err0 (B,) initial ``|r|_W^2`` and iters (B,) int64."""
+    nc = MV.shape[0]
     nq = wphi.shape[0]
-    MV = M @ VT  # (n_c, 2 N): a free coefficient's twists at the nodes
     X0 = np.empty((6, VT.shape[1]))
     G = np.empty((nq, 4, 4))
     Gn = np.empty((nq, 4, 4))

@@ -144,6 +144,7 @@ def _compiled(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor, W:
     arr[2] = arr[2].copy()  # c: refined in place
     VT = integrate._node_powers_T(a0.shape[-1], n_steps)
     wphi = (wq[:, None] * phi).contiguous().numpy()
+    arr[1] = arr[1] @ VT  # M -> M VT (n_c, 2 N): the free coefficients' twists at the nodes, once
     B = c0.shape[0]
     err, err0 = np.empty(B), np.empty(B)
     iters = np.zeros(B, dtype=np.int64)
@@ -182,7 +183,7 @@ def gauss_newton(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor,
     """
     if jacobian not in ("linearized", "autograd"):
         raise ValueError(f"jacobian must be 'linearized' or 'autograd', got {jacobian!r}")
-    if jacobian == "linearized" and _kernels.enabled() and c0.device.type == "cpu":
+    if jacobian == "linearized" and _kernels.serves(c0):
         return _compiled(a0, M, c0, T, g_target, W, n_steps, tol, max_iter, mu0)
     g_inv = se3.inverse(se3.exp(se3.log(g_target, check=False)))
     Winv = torch.linalg.inv(W)

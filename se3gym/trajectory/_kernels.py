@@ -20,6 +20,7 @@ The coefficient series and switch points are :mod:`se3gym.geometry._series`' (fl
 """
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 import os
@@ -54,6 +55,23 @@ def set_enabled(flag: bool) -> bool:
     old = enabled()
     _TORCH_ONLY = not flag
     return old
+
+
+def serves(*tensors) -> bool:
+    """The kernels serve a call on these tensors: they are on, and every tensor is on the CPU where
+    no autograd or functorch transform sees it (those keep the torch paths)."""
+    return enabled() and all(t.device.type == "cpu" and _series._plain(t) for t in tensors)
+
+
+@contextlib.contextmanager
+def torch_paths():
+    """Within the block, every call takes the torch paths (the reference; tests and benchmarks
+    compare the two); the previous state is restored afterwards."""
+    old = set_enabled(False)
+    try:
+        yield
+    finally:
+        set_enabled(old)
 
 
 def run(kernel, n: int, *args, threads: int | None = None) -> None:
@@ -97,7 +115,7 @@ def log_poses(g):
     None otherwise (the caller takes the torch log). Arguments trusted (finite poses)."""
     import torch
 
-    if not (enabled() and g.device.type == "cpu" and _series._plain(g)):
+    if not serves(g):
         return None
     G = g.detach().reshape(-1, 4, 4).to(torch.float64).contiguous().numpy()
     out = np.empty((G.shape[0], 6))

@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from se3gym._checks import check_tensor
-from se3gym.geometry import _series, se3
+from se3gym.geometry import se3
 from se3gym.trajectory import _kernels
 
 METHODS = ("magnus4", "euler")
@@ -169,8 +169,7 @@ def _compiled_ok(poly, method: str) -> bool:
     """The compiled sweep (:mod:`._kernels`) serves this call: Magnus-4 on a CPU TwistPolynomial
     that no autograd or functorch transform sees (those keep the torch planes)."""
     a = getattr(poly, "normalized", None)
-    return (method == "magnus4" and a is not None and _kernels.enabled() and a.device.type == "cpu"
-            and _series._plain(a) and _series._plain(poly.T))
+    return method == "magnus4" and a is not None and _kernels.serves(a, poly.T)
 
 
 def _compiled_grid(poly, n_steps: int, every: int) -> Tensor:

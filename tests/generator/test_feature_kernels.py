@@ -46,11 +46,8 @@ def test_bad_metrics_get_the_same_errors_as_check_metric(bad, message):
 def test_declines_autograd_and_the_torch_switch():
     W = _metrics(1, torch.float64)
     assert fk.metric_summary(W.clone().requires_grad_(True), 1e-6) is None
-    old = _kernels.set_enabled(False)
-    try:
+    with _kernels.torch_paths():
         assert fk.metric_summary(W, 1e-6) is None and fk.embed(W, 1e-6) is None
-    finally:
-        _kernels.set_enabled(old)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -59,11 +56,8 @@ def test_plans_agree_with_the_torch_path(dtype):
     gen = tiny_model(perturb=0.02)
     ps = problems("WCB", "MM", 12, dtype=dtype)
     poly, info = gen.plan(ps.boundary(), ps.W, return_info=True, warn=False)
-    old = _kernels.set_enabled(False)
-    try:
+    with _kernels.torch_paths():
         ref, ref_info = gen.plan(ps.boundary(), ps.W, return_info=True, warn=False)
-    finally:
-        _kernels.set_enabled(old)
     tol = dict(rtol=1e-4, atol=1e-5) if dtype == torch.float32 else dict(rtol=1e-9, atol=1e-10)
     torch.testing.assert_close(poly.normalized, ref.normalized, **tol)
     torch.testing.assert_close(poly.T, ref.T, **tol)
@@ -93,12 +87,9 @@ def test_compiled_inputs_equal_features_and_flags_on_out_of_distribution_problem
     z, cond = fk.metric_summary(W, gen.cfg.embed_delta)
     lo, hi, _, bounds = _flag_tables(gen, W.dtype, W.device)
     f, flags, g = fk.inputs(gen, bd, W, z, cond, lo, hi, bounds, 1.0 + BOUNDARY_SLACK)
-    old = _kernels.set_enabled(False)
-    try:
+    with _kernels.torch_paths():
         f_ref = features(bd, W, gen.cfg.embed_delta)
         flags_ref = distribution_flags(gen, bd, W, f_ref)
-    finally:
-        _kernels.set_enabled(old)
     torch.testing.assert_close(g, bd.relative(), rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(f, f_ref, rtol=1e-10, atol=1e-10)
     assert set(flags) == set(flags_ref)
@@ -112,8 +103,5 @@ def test_warm_up_compiles_and_reports_its_time():
 
     gen = tiny_model()
     assert warm_up(gen) >= 0.0 and warm_up(gen) < 5.0  # the second call finds the kernels compiled
-    old = _kernels.set_enabled(False)
-    try:
+    with _kernels.torch_paths():
         assert warm_up(gen) == 0.0
-    finally:
-        _kernels.set_enabled(old)

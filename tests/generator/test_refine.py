@@ -86,11 +86,8 @@ def test_compiled_refinement_equals_the_torch_loop(model, tol):
     with torch.no_grad():
         out = model.raw(bd, W)
     compiled = _refine(model, out, bd, W, tol=tol, max_iter=20)[0]
-    old = _kernels.set_enabled(False)
-    try:
+    with _kernels.torch_paths():
         reference = _refine(model, out, bd, W, tol=tol, max_iter=20)[0]
-    finally:
-        _kernels.set_enabled(old)
     assert bool(reference.converged.all()) and int(reference.iterations.max()) >= 2
     assert torch.equal(compiled.iterations, reference.iterations)
     assert torch.equal(compiled.converged, reference.converged)
@@ -112,11 +109,8 @@ def test_compiled_refinement_rejects_a_worse_step_and_stops_at_max_iter():
     W = torch.diag(torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0, 6.0], dtype=torch.float64)).expand(3, 6, 6)
     args = (a0, M, torch.zeros(3, 6, 1, dtype=torch.float64), torch.ones(3, dtype=torch.float64), target, W, 4)
     res = gauss_newton(*args, tol=1e-30, max_iter=3, mu0=1e-3)
-    old = _kernels.set_enabled(False)
-    try:
+    with _kernels.torch_paths():
         ref = gauss_newton(*args, tol=1e-30, max_iter=3, mu0=1e-3)
-    finally:
-        _kernels.set_enabled(old)
     assert torch.equal(res.iterations, ref.iterations) and int(res.iterations.max()) == 3
     torch.testing.assert_close(res.c, ref.c, rtol=1e-9, atol=1e-12)
     torch.testing.assert_close(res.pose_error, ref.pose_error, rtol=1e-9, atol=1e-15)

@@ -14,9 +14,8 @@ pytestmark = pytest.mark.skipif(not _kernels.AVAILABLE, reason="numba not instal
 @pytest.fixture
 def torch_only():
     """Run the body on the torch paths (the reference), restoring the kernels afterwards."""
-    old = _kernels.set_enabled(False)
-    yield
-    _kernels.set_enabled(old)
+    with _kernels.torch_paths():
+        yield
 
 
 def _twists(n: int, seed: int = 0) -> torch.Tensor:
@@ -78,11 +77,8 @@ def test_poses_and_end_pose_route_through_the_kernel(dtype):
     poly = _polys(70, dtype)  # > 64 problems: split over threads
     g0 = se3.exp(0.3 * torch.randn(70, 6, dtype=torch.float64)).to(dtype)
     P, E = poly.poses(32, g0=g0), poly.end_pose(32, g0=g0)
-    old = _kernels.set_enabled(False)
-    try:
+    with _kernels.torch_paths():
         P_ref, E_ref = poly.poses(32, g0=g0), poly.end_pose(32, g0=g0)
-    finally:
-        _kernels.set_enabled(old)
     assert P.dtype == dtype and P.shape == (70, 33, 4, 4) and E.shape == (70, 4, 4)
     tol = 1e-12 if dtype == torch.float64 else 2e-5  # float32: the torch path rounds every step
     torch.testing.assert_close(P, P_ref, rtol=0, atol=tol)
@@ -130,8 +126,5 @@ def test_log_poses_matches_torch_and_declines_autograd(dtype):
     tol = 1e-11 if dtype == torch.float64 else 1e-5
     torch.testing.assert_close(out, ref, rtol=tol, atol=tol)
     assert _kernels.log_poses(g.clone().requires_grad_(True)) is None  # autograd: the torch log
-    old = _kernels.set_enabled(False)
-    try:
+    with _kernels.torch_paths():
         assert _kernels.log_poses(g) is None
-    finally:
-        _kernels.set_enabled(old)
