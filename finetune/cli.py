@@ -6,8 +6,9 @@
 
 Training shows a progress bar, writes atomic snapshots ``OUT_DIR/last.pt`` and resumes from them
 (``--no-resume`` starts over); at the end it exports the model-only checkpoint (``export`` in the
-config: ``assets/generator_quad_stage1.pt`` / ``..._stage2.pt``). ``eval`` writes
-``docs/results/finetune.{md,json}``.
+config: ``runs/finetune_stage1/generator_quad_stage1.pt`` / ``..._stage2...``; replacing the shipped
+``assets/generator_quad_stage{1,2}.pt`` takes ``--export PATH --force``). ``eval`` writes
+``runs/finetune_eval/finetune.{md,json}`` (the committed ones: ``--out-dir docs/results --force``).
 """
 from __future__ import annotations
 
@@ -15,13 +16,14 @@ import argparse
 import dataclasses
 import json
 
+from se3gym.cli import HelpFormatter, int_range
 from se3gym.paths import ASSETS
 
 
 def build_parser(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="stage", required=True, metavar="{stage1,stage2,eval}")
     for stage in ("stage1", "stage2"):
-        s = sub.add_parser(stage, help=f"run (or resume) fine-tuning {stage}")
+        s = sub.add_parser(stage, help=f"run (or resume) fine-tuning {stage}", formatter_class=HelpFormatter)
         s.add_argument("--config", default=str(ASSETS / "configs" / f"finetune_{stage}.toml"),
                        help="TOML config ([finetune], [loss], [data]" + (", [quad])" if stage == "stage2" else ")"))
         s.add_argument("--init", help="checkpoint to start from (overrides finetune.init)")
@@ -35,15 +37,18 @@ def build_parser(p: argparse.ArgumentParser) -> None:
         s.add_argument("--max-minutes", type=float, help="stop (with a snapshot) after this many minutes")
         s.add_argument("--no-resume", action="store_true", help="ignore an existing OUT_DIR/last.pt")
         s.add_argument("--no-progress", action="store_true", help="no progress bar")
-    e = sub.add_parser("eval", help="pretrained vs stage 1 vs stage 2 on held-out problems and flights")
+        s.add_argument("--force", action="store_true", help="let --export replace a shipped checkpoint in assets/")
+    e = sub.add_parser("eval", help="pretrained vs stage 1 vs stage 2 on held-out problems and flights",
+                       formatter_class=HelpFormatter)
     e.add_argument("--pretrained", default=str(ASSETS / "generator.pt"))
     e.add_argument("--stage1", default=str(ASSETS / "generator_quad_stage1.pt"))
     e.add_argument("--stage2", default=str(ASSETS / "generator_quad_stage2.pt"))
-    e.add_argument("--problems", type=int, default=256, help="held-out problems (default 256)")
+    e.add_argument("--problems", type=int_range(1), default=256, help="held-out problems")
     e.add_argument("--waypoints", type=int, nargs="*", default=[2, 3, 4, 5, 6],
                    help="one course per entry, with that many waypoints (default 2 3 4 5 6; none: no flights)")
-    e.add_argument("--out-dir", default="docs/results", help="where finetune.{md,json} go")
+    e.add_argument("--out-dir", default="runs/finetune_eval", help="where finetune.{md,json} go")
     e.add_argument("--json", action="store_true", help="print the payload as a last line of JSON")
+    e.add_argument("--force", action="store_true", help="replace finetune.{md,json} in docs/results/")
 
 
 def _overrides(args: argparse.Namespace) -> dict:
@@ -63,29 +68,38 @@ def run(args: argparse.Namespace) -> int:
         from pathlib import Path
 
         from finetune.evaluate import evaluate_checkpoints
+        from se3gym.outputs import check_dir
 
+        check_dir(args.out_dir, stems=["finetune"], force=args.force)
         paths = {k: getattr(args, k) for k in ("pretrained", "stage1", "stage2") if Path(getattr(args, k)).is_file()}
         if not paths:
             raise FileNotFoundError(f"none of the checkpoints exists: {args.pretrained}, {args.stage1}, {args.stage2}")
         payload = evaluate_checkpoints(paths, n_problems=args.problems, waypoints=tuple(args.waypoints),
                                        out_dir=args.out_dir)
-        print(f"wrote {args.out_dir}/finetune.md and .json")
         if args.json:
             print(json.dumps({k: payload[k] for k in ("results", "targets")}, default=float))
         return 0
+    from pathlib import Path
+
+    from se3gym.outputs import check_dir, check_file, wrote
+
     if args.stage == "stage1":
-        from finetune.stage1 import load_stage1, train_stage1
+        from finetune.stage1 import load_stage1, train_stage1 as train_stage
 
         cfg = load_stage1(args.config)
         cfg = dataclasses.replace(cfg, finetune=dataclasses.replace(cfg.finetune, **_overrides(args)))
-        metrics, _ = train_stage1(cfg, resume=not args.no_resume)
     else:
-        from finetune.stage2 import load_stage2, train_stage2
+        from finetune.stage2 import load_stage2, train_stage2 as train_stage
 
         cfg = load_stage2(args.config)
         cfg = dataclasses.replace(cfg, finetune=dataclasses.replace(cfg.finetune, **_overrides(args)))
         if args.anchor:
             cfg = dataclasses.replace(cfg, quad=dataclasses.replace(cfg.quad, anchor=args.anchor))
-        metrics, _ = train_stage2(cfg, resume=not args.no_resume)
+    ft = cfg.finetune
+    check_dir(ft.out_dir, stems=["last", "log"], force=args.force, what="run folder (finetune.out_dir)")
+    if ft.export:
+        check_file(ft.export, force=args.force, what="export (finetune.export)")
+    metrics, _ = train_stage(cfg, resume=not args.no_resume)
+    wrote(*(Path(ft.out_dir) / n for n in ("last.pt", "log.csv") if (Path(ft.out_dir) / n).exists()), ft.export or None)
     print(json.dumps(metrics, default=float))
     return 0

@@ -13,7 +13,7 @@ Two parts, both measured, nothing assumed:
    planning units) and flown in ``quad_sim.fly``: tracking RMS [m], crash rate, thrust-saturation
    share.
 
-Results go to ``docs/results/finetune.{md,json}`` (``se3gym.bench.common.write_results``).
+Results go to ``OUT_DIR/finetune.{md,json}`` when ``out_dir`` is given (``se3gym.bench.common.write_results``).
 """
 from __future__ import annotations
 
@@ -83,7 +83,7 @@ def flight_metrics(gen: Generator, waypoints: list[int], quad=None, units: Plann
 
 
 def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, waypoints=(2, 3, 4, 5, 6),
-                         data: QuadDataConfig | None = None, out_dir: str | Path | None = "docs/results",
+                         data: QuadDataConfig | None = None, out_dir: str | Path | None = None,
                          limits: QuadLimits | None = None, log=print) -> dict:
     """Evaluate each checkpoint of ``paths`` (name -> file); write ``finetune.{md,json}`` under
     ``out_dir`` (None: do not write). Returns the payload."""

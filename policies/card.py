@@ -65,7 +65,7 @@ def write_card(model: str | Path, eval_json: str | Path, out_dir: str | Path | N
                name: str = "policy_ppo.zip", note: str | None = None) -> tuple[Path, Path]:
     """Copy ``model`` to ``out_dir/name`` and write ``out_dir/POLICY.md``; ``train_config.json`` is
     looked up next to the model (or one folder up, for checkpoints). Returns both paths."""
-    from se3gym.bench.common import atomic_write_text
+    from se3gym._io import atomic_write_text
     from se3gym.paths import ASSETS
 
     model = Path(model)

@@ -6,44 +6,68 @@ import argparse
 import json
 
 
+#: The shipped policy ``rl eval`` compares with the zero residual by default (under ``assets/``).
+SHIPPED_POLICY = "policy_ppo.zip"
+
+
 def build_parser(parser: argparse.ArgumentParser) -> None:
+    from se3gym.cli import HelpFormatter, int_range
+
     sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
-    t = sub.add_parser("train", help="train a residual PPO or SAC policy (progress bar, eval callback, checkpoints)")
-    t.add_argument("--algo", choices=("ppo", "sac"), default="ppo")
-    t.add_argument("--timesteps", type=int, default=10_000, help="environment steps (segments) to train for")
-    t.add_argument("--n-envs", type=int, default=1, help="parallel environments (SubprocVecEnv if > 1)")
-    t.add_argument("--seed", type=int, default=0)
+    t = sub.add_parser("train", help="train a residual PPO or SAC policy (progress bar, eval callback, checkpoints)",
+                       formatter_class=HelpFormatter)
+    t.add_argument("--algo", choices=("ppo", "sac"), default="ppo", help="the algorithm")
+    t.add_argument("--timesteps", type=int_range(1), default=10_000,
+                   help="environment steps (segments) to train for (PPO rounds up to whole rollouts)")
+    t.add_argument("--n-envs", type=int_range(1, 256), default=1, help="parallel environments (SubprocVecEnv if > 1)")
+    t.add_argument("--seed", type=int_range(0), default=0, help="seed of the model and the training courses")
     t.add_argument("--generator", default="pretrained", help="pretrained | stage1 | stage2 | checkpoint path")
-    t.add_argument("--n-waypoints", type=int, default=None, help="waypoints per training course")
-    t.add_argument("--eval-freq", type=int, default=1_000, help="evaluate every N steps (0: never)")
-    t.add_argument("--eval-episodes", type=int, default=5)
-    t.add_argument("--checkpoint-freq", type=int, default=2_000, help="checkpoint every N steps (0: never)")
+    t.add_argument("--n-waypoints", type=int_range(1, 64), default=None,
+                   help="waypoints per training course (default: the env's)")
+    t.add_argument("--eval-freq", type=int_range(0), default=1_000, help="evaluate every N steps (0: never)")
+    t.add_argument("--eval-episodes", type=int_range(1), default=5, help="courses per evaluation")
+    t.add_argument("--checkpoint-freq", type=int_range(0), default=2_000, help="checkpoint every N steps (0: never)")
     t.add_argument("--out", default="runs/rl", help="output folder")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.add_argument("--init", default=None, help="continue training this saved model (fine-tuning)")
-    t.add_argument("--n-steps", type=int, default=None, help="PPO rollout length per env")
-    t.add_argument("--batch-size", type=int, default=None, help="PPO/SAC minibatch size")
-    e = sub.add_parser("eval", help="zero residual vs a trained policy on held-out courses (Markdown + JSON)")
-    e.add_argument("--policy", default=None, help="trained model (.zip); omit to evaluate the zero residual only")
+    t.add_argument("--n-steps", type=int_range(1), default=None, help="PPO rollout length per env (default 128)")
+    t.add_argument("--batch-size", type=int_range(1), default=None, help="PPO/SAC minibatch size (default 64 / 128)")
+    t.add_argument("--force", action="store_true", help="let --out be a protected folder (assets/, docs/results/)")
+    e = sub.add_parser("eval", help="the shipped (or a given) policy vs the zero residual on held-out courses",
+                       formatter_class=HelpFormatter)
+    e.add_argument("--policy", default="shipped",
+                   help=f"trained model (.zip); 'shipped' (default) is assets/{SHIPPED_POLICY}, 'none' evaluates "
+                        "the zero residual only")
     e.add_argument("--generator", default="pretrained", help="pretrained | stage1 | stage2 | checkpoint path")
-    e.add_argument("--episodes", type=int, default=50, help="held-out courses")
-    e.add_argument("--seed0", type=int, default=10_000, help="first held-out course seed")
-    e.add_argument("--n-waypoints", type=int, default=None)
-    e.add_argument("--out", default="docs/results", help="folder for rl_eval.json / rl_eval.md")
-    e.add_argument("--stem", default="rl_eval")
-    c = sub.add_parser("card", help="copy a trained model into assets/ and write its card from an rl_eval JSON")
+    e.add_argument("--episodes", type=int_range(1), default=50, help="held-out courses")
+    e.add_argument("--seed0", type=int_range(0), default=10_000, help="first held-out course seed")
+    e.add_argument("--n-waypoints", type=int_range(1, 64), default=None, help="waypoints per course (default: the env's)")
+    e.add_argument("--out", default="runs/rl_eval", help="folder for STEM.json / STEM.md")
+    e.add_argument("--stem", default="rl_eval", help="file stem of the outputs")
+    e.add_argument("--force", action="store_true", help="replace the outputs in docs/results/")
+    c = sub.add_parser("card", help="copy a trained model and write its card from an rl_eval JSON",
+                       formatter_class=HelpFormatter)
     c.add_argument("--model", required=True, help="trained model (.zip) of an 'rl train' run")
     c.add_argument("--eval", required=True, help="rl_eval.json of 'se3gym rl eval --policy MODEL'")
-    c.add_argument("--out", default=None, help="folder (default: assets/)")
-    c.add_argument("--name", default="policy_ppo.zip")
+    c.add_argument("--out", default="runs/policy",
+                   help="folder of the model and its POLICY.md (ship with --out assets --force)")
+    c.add_argument("--name", default=SHIPPED_POLICY, help="file name of the copied model")
     c.add_argument("--note", default=None, help="free text for the card's Notes section (e.g. training history)")
+    c.add_argument("--force", action="store_true", help="replace the model and card in assets/")
 
 
 def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from se3gym.outputs import check_dir, check_file, wrote
+
     if args.action == "card":
         from policies.card import write_card
 
+        check_file(Path(args.out) / args.name, force=args.force, what="policy")
+        check_file(Path(args.out) / "POLICY.md", force=args.force, what="policy card")
         dst, card = write_card(args.model, args.eval, args.out, args.name, args.note)
+        wrote(dst, card)
         print(json.dumps({"model": str(dst), "card": str(card)}))
         return 0
     env = {} if args.n_waypoints is None else {"n_waypoints": args.n_waypoints}
@@ -58,16 +82,24 @@ def run(args: argparse.Namespace) -> int:
             policy = dataclasses.replace(policy, ppo_n_steps=args.n_steps)
         if args.batch_size is not None:
             policy = dataclasses.replace(policy, ppo_batch_size=args.batch_size, sac_batch_size=args.batch_size)
+        check_dir(args.out, force=args.force, what="run folder (--out)")
         cfg = TrainConfig(algo=args.algo, timesteps=args.timesteps, n_envs=args.n_envs, seed=args.seed,
                           generator=args.generator, env=env, eval_freq=args.eval_freq,
                           n_eval_episodes=args.eval_episodes, checkpoint_freq=args.checkpoint_freq,
                           out_dir=args.out, progress_bar=not args.no_progress, init=args.init)
         path = train(cfg, policy)
+        wrote(*sorted(p for p in Path(args.out).rglob("*") if p.is_file()))
         print(json.dumps({"model": str(path), "timesteps": args.timesteps, "algo": args.algo}))
         return 0
     from policies.evaluate import evaluate
+    from se3gym import paths
 
-    payload = evaluate(args.policy, args.generator, n_episodes=args.episodes, seed0=args.seed0, env_kwargs=env,
+    policy = {"shipped": str(paths.ASSETS / SHIPPED_POLICY), "none": None}.get(args.policy, args.policy)
+    if policy is not None and not Path(policy).is_file():
+        raise FileNotFoundError(f"policy not found: {policy}" + (" (pass --policy none for the zero residual only)"
+                                                                  if args.policy == "shipped" else ""))
+    check_dir(args.out, stems=[args.stem], force=args.force)
+    payload = evaluate(policy, args.generator, n_episodes=args.episodes, seed0=args.seed0, env_kwargs=env,
                        out_dir=args.out, stem=args.stem)
     line = {k: v for k, v in payload.items() if k in ("comparison", "n_episodes")}
     line["summaries"] = {k: {m: s[m]["mean"] for m in s} for k, s in payload["summaries"].items()}

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from policies.residual import ALGOS, PolicyConfig, make_model
+from se3gym._io import atomic_write_text
 
 __all__ = ["ENV_ID", "TrainConfig", "make_envs", "train"]
 
@@ -98,6 +99,14 @@ def make_envs(cfg: TrainConfig, n_envs: int, seed: int):
     return make_vec_env(ENV_ID, n_envs=n_envs, seed=seed, env_kwargs=kwargs, vec_env_cls=vec_cls, **extra)
 
 
+def effective_timesteps(cfg: TrainConfig, policy: PolicyConfig) -> int:
+    """The steps a run of ``cfg.timesteps`` really takes: PPO collects whole rollouts of
+    ``ppo_n_steps x n_envs`` steps, SAC steps all ``n_envs`` envs together, so the budget rounds up
+    to a whole number of those (what the progress bar counts)."""
+    unit = policy.ppo_n_steps * cfg.n_envs if cfg.algo == "ppo" else cfg.n_envs
+    return -(-cfg.timesteps // unit) * unit
+
+
 def train(cfg: TrainConfig, policy: PolicyConfig | None = None) -> Path:
     """Train; returns the path of the final model."""
     import torch
@@ -107,8 +116,14 @@ def train(cfg: TrainConfig, policy: PolicyConfig | None = None) -> Path:
     policy = PolicyConfig() if policy is None else policy
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "train_config.json").write_text(json.dumps(
-        {"train": dataclasses.asdict(cfg), "policy": dataclasses.asdict(policy)}, indent=2) + "\n")
+    steps = effective_timesteps(cfg, policy)
+    if steps != cfg.timesteps:
+        what = f"whole rollouts of {policy.ppo_n_steps} x {cfg.n_envs} steps" if cfg.algo == "ppo" else \
+            f"all {cfg.n_envs} envs at once"
+        print(f"training {steps} steps: {cfg.algo.upper()} collects {what} ({cfg.timesteps} asked)", flush=True)
+    atomic_write_text(out / "train_config.json", json.dumps(
+        {"train": dataclasses.asdict(cfg), "policy": dataclasses.asdict(policy), "effective_timesteps": steps},
+        indent=2) + "\n")
     envs = make_envs(cfg, cfg.n_envs, cfg.seed)
     callbacks = []
     eval_env = None
@@ -129,7 +144,7 @@ def train(cfg: TrainConfig, policy: PolicyConfig | None = None) -> Path:
             model = load_model(cfg.init, cfg.algo)
             model.set_env(envs)
             model.set_random_seed(cfg.seed)
-        model.learn(total_timesteps=cfg.timesteps, callback=callbacks, progress_bar=cfg.progress_bar,
+        model.learn(total_timesteps=steps, callback=callbacks, progress_bar=cfg.progress_bar,
                     reset_num_timesteps=cfg.init is None)
         final = out / f"{cfg.algo}_final.zip"
         model.save(final)

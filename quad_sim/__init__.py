@@ -3,6 +3,10 @@
 ``fly(FlatReference) -> FlightLog``; ``Simulator`` flies segment after segment, keeping the state; ``FlightLog.to_rerun(path)`` writes a Rerun replay.
 quad_sim may import ``se3gym.geometry`` and ``se3gym.trajectory``, nothing further right.
 """
+from quad_sim._gl import choose_headless_gl as _choose_headless_gl
+
+_choose_headless_gl()  # before mujoco is first imported: offscreen rendering works headless
+
 from quad_sim.controller import ControllerConfig, GeometricController, attitude_error
 from quad_sim.flatness import FlatState, attitude_from_force, flat_to_state, reference_from_twist
 from quad_sim.flight import Disturbance, SimState, Simulator, fly

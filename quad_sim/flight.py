@@ -57,7 +57,8 @@ class Disturbance:
         position_noise, velocity_noise: std of white measurement noise per axis [m], [m/s].
         attitude_noise: std per axis [rad] of a body-frame rotation error, R_meas = R exp(hat(n)).
         rate_noise: std per axis of body-rate noise [rad/s].
-        seed: seed of the noise generator (same seed, same noise, same flight).
+        seed: seed of the noise generator (same seed, same noise, same flight), an int >= 0; an
+            environment passes its own generator to ``Simulator.reset`` instead.
     """
 
     wind_force: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -80,6 +81,8 @@ class Disturbance:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"Disturbance.{name} must be a finite std >= 0, got {v}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise ValueError(f"Disturbance.seed must be an int >= 0, got {self.seed!r}")
 
     @property
     def has_mismatch(self) -> bool:
@@ -115,7 +118,8 @@ class Simulator:
         quad: the vehicle model the controller believes in; default ``Quadrotor.crazyflie()``.
         controller: default ``GeometricController(quad.params)``.
         disturbance: wind, model mismatch (simulated mass/inertia scaled) and sensor noise; default
-            none. The noise generator is seeded at every ``reset``.
+            none. The noise restarts at every ``reset`` (from its ``rng`` argument, or seeded with
+            ``Disturbance.seed``).
         dt_control: control period [s], at most 0.002 and a whole multiple of the physics timestep.
         divergence_bound: position error [m] beyond which a flight counts as diverged.
         floor_margin: depth [m] below z = 0 at which the body counts as below the floor.
@@ -157,19 +161,31 @@ class Simulator:
         sp = self.sim.params
         return np.full(4, math.sqrt(sp.mass * sp.gravity / (4 * sp.k_f)))
 
-    def reset(self, position, R, v_world, omega_body, rotor_speeds=None, t: float = 0.0) -> SimState:
+    def reset(self, position, R, v_world, omega_body, rotor_speeds=None, t: float = 0.0, *,
+              rng: np.random.Generator | None = None) -> SimState:
         """Put the vehicle in a state: position (3,) [m], R (3, 3) body to world, v_world (3,) [m/s],
         omega_body (3,) [rad/s], rotor_speeds (4,) [rad/s] (default: hover speeds of the simulated
-        body), clock ``t`` [s]. Clears a crash and re-seeds the sensor noise."""
+        body), clock ``t`` [s]. Clears a crash and restarts the sensor noise: drawn from ``rng``
+        when given (e.g. an environment's ``np_random``, so the noise follows its seed), otherwise
+        from a fresh generator seeded with ``Disturbance.seed`` (same seed, same noise)."""
         vals = {}
         for name, v, shape in (("position", position, (3,)), ("R", R, (3, 3)), ("v_world", v_world, (3,)),
                                ("omega_body", omega_body, (3,)), ("rotor_speeds", rotor_speeds, (4,))):
             if v is None:
-                continue
-            a = np.asarray(v, dtype=float)
-            if a.shape != shape or not np.all(np.isfinite(a)):
-                raise ValueError(f"{name} must be a finite array of shape {shape}, got {a.shape}")
+                if name == "rotor_speeds":
+                    continue
+                raise ValueError(f"Simulator.reset: {name} is required (an array of shape {shape}), got None")
+            try:
+                a = np.asarray(v, dtype=float)
+            except (TypeError, ValueError):
+                raise ValueError(f"Simulator.reset: {name} must be numbers of shape {shape}, got {v!r}") from None
+            if a.shape != shape:
+                raise ValueError(f"Simulator.reset: {name} must have shape {shape}, got {a.shape}")
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"Simulator.reset: {name} must be finite, got NaN or Inf in {a.tolist()}")
             vals[name] = a
+        if rng is not None and not isinstance(rng, np.random.Generator):
+            raise ValueError(f"Simulator.reset: rng must be a numpy Generator or None, got {type(rng).__name__}")
         R = vals["R"]
         if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
             raise ValueError("R must be a rotation matrix (orthonormal, det +1)")
@@ -183,13 +199,13 @@ class Simulator:
         self.sim.set_state(d, vals["position"], R, vals["v_world"], vals["omega_body"])
         d.xfrc_applied[self.sim.body_id, :3] = self.disturbance.wind_force
         d.xfrc_applied[self.sim.body_id, 3:] = self.disturbance.wind_torque
-        self._rng = np.random.default_rng(self.disturbance.seed)
+        self._rng = np.random.default_rng(self.disturbance.seed) if rng is None else rng
         self._airborne = d.ncon == 0  # started on the ground: airborne once TAKEOFF_HEIGHT above the start
         self._z_takeoff = float(vals["position"][2]) + TAKEOFF_HEIGHT
         self.time, self.crash_reason, self._ready = float(t), None, True
         return self.state()
 
-    def reset_to_reference(self, reference: FlatReference) -> SimState:
+    def reset_to_reference(self, reference: FlatReference, *, rng: np.random.Generator | None = None) -> SimState:
         """Reset to the reference's initial state (position, velocity, attitude and body rates from
         flatness), with rotor speeds at the thrusts that state needs, clock at ``reference.t[0]``."""
         if not isinstance(reference, FlatReference):
@@ -203,7 +219,7 @@ class Simulator:
                              "(free fall, x_ddot = -g e3, or thrust axis along the heading)")
         u0 = sp.mixer_inv @ np.concatenate(([ff0.thrust], ff0.moment))
         w = np.sqrt(np.clip(u0, sp.thrust_min, sp.thrust_max) / sp.k_f)
-        return self.reset(reference.x[0], ff0.R, reference.x_dot[0], ff0.omega, w, t=float(reference.t[0]))
+        return self.reset(reference.x[0], ff0.R, reference.x_dot[0], ff0.omega, w, t=float(reference.t[0]), rng=rng)
 
     def state(self) -> SimState:
         """The current true state (copies)."""
@@ -334,6 +350,23 @@ class Simulator:
             dt_control=dt_control,
             meta={"model": sim.source, "disturbance": asdict(self.disturbance), "controller": asdict(controller.config),
                   "physics_timestep": sim.timestep, "rotor_xy": sp.rotor_xy},
+        )
+
+    def state_log(self) -> FlightLog:
+        """A one-sample :class:`FlightLog` of the current state (its own reference, the rotor speeds
+        as they are): what a replay shows before anything was flown, e.g. right after ``reset``."""
+        s = self.state()
+        sp = self.sim.params
+        thrusts = sp.k_f * s.rotor_speeds**2
+        one = lambda a: np.asarray(a, dtype=float)[None]  # noqa: E731
+        return FlightLog(
+            t=np.array([s.t]), position=one(s.position), velocity=one(s.v_world), quat_wxyz=one(s.quat_wxyz),
+            rotation=one(s.R), body_rates=one(s.omega_body), ref_position=one(s.position), ref_velocity=one(s.v_world),
+            ref_yaw=np.array([math.atan2(s.R[1, 0], s.R[0, 0])]), desired_rotation=one(s.R),
+            thrust=np.array([float(thrusts.sum())]), moment=np.zeros((1, 3)), rotor_thrust_cmd=one(thrusts),
+            rotor_speed=one(s.rotor_speeds), rotor_speed_cmd=one(s.rotor_speeds), e_R=np.zeros((1, 3)),
+            e_omega=np.zeros((1, 3)), saturated=np.zeros(1, dtype=bool), dt_control=self.dt_control,
+            meta={"model": self.sim.source, "disturbance": asdict(self.disturbance), "rotor_xy": sp.rotor_xy},
         )
 
     # --- rendering -----------------------------------------------------------------------------

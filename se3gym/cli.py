@@ -23,6 +23,62 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps descriptions as written and shows each option's default (unless its help already
+    says it, or there is none to show)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        h = action.help or ""
+        if (not action.option_strings or "default" in h.lower() or action.default in (None, False, [], ())
+                or action.default is argparse.SUPPRESS):
+            return h
+        return h + " (default: %(default)s)"
+
+
+def int_range(lo: int, hi: int | None = None):
+    """An argparse ``type``: an int in ``[lo, hi]`` (no upper bound if ``hi`` is None); a bad value
+    ends the command with argparse's message and exit status 2."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if v < lo or (hi is not None and v > hi):
+            raise argparse.ArgumentTypeError(f"must be {'>= ' + str(lo) if hi is None else f'in {lo}..{hi}'}, got {v}")
+        return v
+
+    parse.__name__ = "int"
+    return parse
+
+
+def name_list(choices) -> "callable":
+    """An argparse ``type`` for ``nargs="+"`` options taking names from ``choices``, each token
+    comma- or space-separated (``--families W0,WH WB`` is W0, WH, WB); returns the token's names.
+    Flatten the resulting list of lists with :func:`flat`."""
+    choices = tuple(choices)
+
+    def parse(text: str) -> list[str]:
+        names = [t for t in text.replace(",", " ").split() if t]
+        bad = [t for t in names if t not in choices]
+        if bad or not names:
+            raise argparse.ArgumentTypeError(f"{', '.join(bad) or repr(text)}: expected names from {', '.join(choices)}")
+        return names
+
+    parse.__name__ = "list"
+    return parse
+
+
+def flat(lists) -> list[str]:
+    """``[["W0", "WH"], ["WB"]] -> ["W0", "WH", "WB"]`` (duplicates dropped, order kept)."""
+    out: list[str] = []
+    for x in lists:
+        for n in ([x] if isinstance(x, str) else x):
+            if n not in out:
+                out.append(n)
+    return out
+
+
 def _top_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="se3gym",
@@ -49,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
 
     tune_from_env()  # before torch loads: short OpenMP spin, glibc keeps freed memory (se3gym.perf)
     module = importlib.import_module(COMMANDS[name][0])
-    parser = argparse.ArgumentParser(prog=f"se3gym {name}", description=COMMANDS[name][1])
+    parser = argparse.ArgumentParser(prog=f"se3gym {name}", description=COMMANDS[name][1], formatter_class=HelpFormatter)
     module.build_parser(parser)
     args = parser.parse_args(argv[1:])
     try:

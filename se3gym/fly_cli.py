@@ -18,12 +18,18 @@ import numpy as np
 
 #: A waypoint counts as reached when the flown path comes this close [m].
 REACH_TOLERANCE = 0.05
+#: Most waypoints of a random course (each is one planned and flown segment).
+MAX_WAYPOINTS = 64
 
 
 def build_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--course", type=Path, help="course file (.json or .toml); default: a random course")
-    p.add_argument("--waypoints", type=int, default=4, help="waypoints of the random course (default 4)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the random course and replanning (default 0)")
+    from se3gym.cli import int_range
+
+    p.add_argument("--course", type=Path, help="course file (.json or .toml, format in the README); "
+                   "default: a random course")
+    p.add_argument("--waypoints", type=int_range(1, MAX_WAYPOINTS), default=4,
+                   help=f"waypoints of the random course, 1..{MAX_WAYPOINTS}")
+    p.add_argument("--seed", type=int_range(0), default=0, help="seed of the random course and replanning")
     p.add_argument("--checkpoint", default="stage2",
                    help="generator checkpoint: 'stage2' (default: the quadrotor fine-tuned model, "
                         "assets/generator_quad_stage2.pt), 'stage1', 'pretrained' (assets/generator.pt) or a path")
@@ -32,11 +38,12 @@ def build_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--wind", type=float, nargs=3, default=None, metavar=("FX", "FY", "FZ"),
                    help="constant wind force on the vehicle [N], world frame")
     p.add_argument("--no-refine", action="store_true", help="fly the raw network plans (no exact-pose refinement)")
-    p.add_argument("--rrd", type=Path, default=Path("flight.rrd"), help="Rerun recording to write (default flight.rrd)")
+    p.add_argument("--rrd", type=Path, default=Path("flight.rrd"), help="Rerun recording to write")
     p.add_argument("--no-rrd", action="store_true", help="do not write a recording")
     p.add_argument("--png", type=Path, default=None, help="also save a picture of the flight (matplotlib PNG)")
     p.add_argument("--spawn", action="store_true", help="open the Rerun viewer on the recording")
     p.add_argument("--json", action="store_true", help="print a last line of JSON")
+    p.add_argument("--force", action="store_true", help="replace an existing file under assets/ or docs/results/")
 
 
 def load_generator(name: str):
@@ -67,27 +74,43 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     import quad_sim
-    from se3gym.envs.course import load_course, random_course
+    from se3gym import outputs
+    from se3gym.envs.course import check_twist_limits, load_course, random_course
     from se3gym.envs.synthesis import plan_course
     from se3gym.envs.units import PlanningUnits
 
+    # every output path and input is checked before the work
+    if not args.no_rrd:
+        outputs.check_file(args.rrd, force=args.force, what="recording (--rrd)")
+    if args.png:
+        outputs.check_file(args.png, force=args.force, what="picture (--png)")
+    if args.replan is not None and not 0.0 < args.replan < 1.0:
+        raise ValueError(f"--replan must be a fraction in (0, 1), got {args.replan}")
     torch.set_num_threads(1)
     course = load_course(args.course) if args.course else random_course(args.waypoints, seed=args.seed)
     gen = load_generator(args.checkpoint)
     gen.eval()
     quad = quad_sim.Quadrotor.crazyflie()
     units = PlanningUnits()
+    check_twist_limits(course, gen.cfg.limits, units)
     W = units.metric(quad.params.mass, quad.params.inertia)
     refine = not args.no_refine
+    not_converged = []  # per plan: refined plans that stopped above the pose tolerance
 
     def planner(bd, W_):
-        return gen.plan(bd, W_, refine=refine)
+        poly, info = gen.plan(bd, W_, refine=refine, return_info=True, warn=False)
+        if refine:
+            not_converged.append(int((~info.converged).sum()))
+        return poly
 
-    from se3gym.generator.plan import warm_up
+    from se3gym.generator.plan import kernels_cached, warm_up
 
+    if kernels_cached() is False:
+        print("compiling the planning kernels (the first run after an install, about 30 s; cached on disk) ...",
+              flush=True)
     compile_s = warm_up(gen)  # the compiled kernels, outside the planning time
     if compile_s > 1.0:
-        print(f"compiled the planning kernels in {compile_s:.0f} s (first run after an install; cached on disk)")
+        print(f"compiled the planning kernels in {compile_s:.0f} s")
     t0 = time.perf_counter()
     plan = plan_course(course, planner, W, units, replan_fraction=args.replan, seed=args.seed)
     plan_s = time.perf_counter() - t0
@@ -110,6 +133,7 @@ def run(args: argparse.Namespace) -> int:
         "plan_ms_per_segment": plan.plan_ms_per_segment(),
         "segments": len(plan.segments),
         "plan_terminal_error_max": float(plan.terminal_errors().max()),
+        "refine_not_converged": int(sum(not_converged)),
         "crashed": bool(log.crashed),
         "crash_reason": log.crash_reason,
         "saturation_share": float(log.saturation_share),
@@ -123,6 +147,7 @@ def run(args: argparse.Namespace) -> int:
     if args.png:
         summary["png"] = str(plot_flight(log, plan.goals, args.png))
     _print_table(summary)
+    outputs.wrote(rrd, summary.get("png"))
     if args.spawn and rrd:
         import subprocess
 
@@ -139,6 +164,7 @@ def _print_table(s: dict) -> None:
         ("course time", f"{s['total_time']:.2f} s ({s['segments']} segments)"),
         ("planning time per segment", f"{s['plan_ms_per_segment']:.1f} ms"),
         ("plan terminal error (max)", f"{s['plan_terminal_error_max']:.2e} m"),
+        ("refinement not converged", f"{s['refine_not_converged']} of {s['segments']} plans" if s["refine"] else "-"),
         ("thrust saturation", f"{100 * s['saturation_share']:.1f} % of steps"),
         ("crashed", f"yes: {s['crash_reason']}" if s["crashed"] else "no"),
         ("recording", s["rrd"] or "-"),

@@ -20,14 +20,17 @@ import numpy as np
 
 
 def build_parser(p: argparse.ArgumentParser) -> None:
+    from se3gym.cli import int_range
+
     p.add_argument("--checkpoint", default="pretrained", help="'pretrained', 'stage1', 'stage2' or a checkpoint path")
-    p.add_argument("--n", type=int, default=32, help="candidates per (family, phase) cell (default 32)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the nominal problems and perturbations")
+    p.add_argument("--n", type=int_range(1, 4096), default=32, help="candidates per (family, phase) cell")
+    p.add_argument("--seed", type=int_range(0), default=0, help="seed of the nominal problems and perturbations")
     p.add_argument("--perturb", type=float, default=0.15,
                    help="size of the terminal perturbations: pose std [rad, units] and twist std as a fraction of the limits")
-    p.add_argument("--out", type=Path, default=Path("docs/results"), help="output folder (default docs/results)")
-    p.add_argument("--stem", default="primitives", help="file stem of the outputs (default primitives)")
+    p.add_argument("--out", type=Path, default=Path("runs/primitives"), help="output folder")
+    p.add_argument("--stem", default="primitives", help="file stem of the outputs")
     p.add_argument("--no-rrd", action="store_true", help="do not write the Rerun recording")
+    p.add_argument("--force", action="store_true", help="replace the outputs in a protected folder (docs/results/)")
 
 
 def sample_library(n: int, seed: int, perturb: float, dtype=None):
@@ -71,8 +74,12 @@ def run(args: argparse.Namespace) -> int:
 
     from se3gym.bench.common import markdown_table, write_results
     from se3gym.fly_cli import load_generator
+    from se3gym.outputs import check_dir, wrote
     from se3gym.trajectory import Boundary, pose_error
 
+    check_dir(args.out, stems=[args.stem], force=args.force)
+    if not args.perturb >= 0:
+        raise ValueError(f"--perturb must be >= 0, got {args.perturb}")
     torch.set_num_threads(1)
     gen = load_generator(args.checkpoint).eval()
     prob, goal, families, phases = sample_library(args.n, args.seed, args.perturb)
@@ -102,6 +109,7 @@ def run(args: argparse.Namespace) -> int:
     png = plot_grid(paths.numpy(), best.numpy(), goal.numpy(), families, phases, args.out / f"{args.stem}.png")
     rrd = None if args.no_rrd else write_rrd(paths.numpy(), best.numpy(), goal.numpy(), families, phases,
                                              args.out / f"{args.stem}.rrd")
+    wrote(png, rrd)
     payload = {"checkpoint": args.checkpoint, "n": n, "seed": args.seed, "perturb": args.perturb,
                "forward_ms": forward_ms, "cells": cells, "png": str(png), "rrd": str(rrd) if rrd else None}
     md = (f"# Motion-primitive library\n\n`se3gym primitives --n {n} --seed {args.seed}` — {F * P * n} primitives "

@@ -183,6 +183,5 @@ def run(args: argparse.Namespace) -> int:
     print(text)
     result = {"machine": machine_info(), "command": command_line("ablation", args), "settings": settings(args),
               "labels": labels, "summary": summary, "training": training, "samples": records}
-    j, m = write_results(out, "ablation", result, text)
-    print(f"wrote {j}, {m} and ablation_hist.png")
+    write_results(out, "ablation", result, text)
     return 0

@@ -1,4 +1,6 @@
-"""``se3gym bench RUNNER``: each runner prints a Markdown table and writes JSON + Markdown.
+"""``se3gym bench RUNNER``: each runner prints a Markdown table and writes JSON + Markdown
+(under ``runs/bench/`` unless ``--out`` says otherwise; replacing committed results in
+``docs/results/`` takes ``--force``).
 
 A runner module defines ``build_parser(parser)`` and ``run(args) -> int``; register it in ``RUNNERS``.
 Runner modules are imported only when they run.
@@ -32,6 +34,16 @@ def run(args: argparse.Namespace) -> int:
     name = args.runner
     module_name, help_ = RUNNERS[name]
     module = importlib.import_module(module_name)
-    p = argparse.ArgumentParser(prog=f"se3gym bench {name}", description=help_)
+    from se3gym.cli import HelpFormatter
+    from se3gym.outputs import check_dir
+
+    p = argparse.ArgumentParser(prog=f"se3gym bench {name}", description=help_, formatter_class=HelpFormatter)
     module.build_parser(p)
-    return int(module.run(p.parse_args(args.runner_args)) or 0)
+    p.add_argument("--force", action="store_true",
+                   help="replace this runner's files in a protected folder (assets/, docs/results/)")
+    ns = p.parse_args(args.runner_args)
+    force = ns.force
+    del ns.force  # not a setting of the run (runners record their settings)
+    if getattr(ns, "out", None) is not None:  # checked before the work: writable, nothing shipped replaced
+        check_dir(ns.out, stems=[name], force=force)
+    return int(module.run(ns) or 0)

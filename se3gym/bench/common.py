@@ -1,7 +1,7 @@
 """Shared output helpers for the benchmark runners: Markdown tables, JSON, machine info."""
 from __future__ import annotations
 
-from se3gym._io import atomic_write
+from se3gym._io import atomic_write_text
 
 import json
 import os
@@ -10,7 +10,9 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-RESULTS_DIR = Path("docs/results")
+#: Default output folder of every benchmark: never the committed ``docs/results/`` (regenerate
+#: those with ``--out docs/results --force``).
+RESULTS_DIR = Path("runs/bench")
 
 
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
@@ -39,15 +41,13 @@ def machine_info() -> dict[str, Any]:
     }
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary file and rename, so readers never see half a file."""
-    atomic_write(path, lambda f: f.write(text.encode()))
-
-
 def write_results(out_dir: Path, stem: str, payload: dict[str, Any], markdown: str) -> tuple[Path, Path]:
     """Write ``STEM.json`` and ``STEM.md`` under ``out_dir`` atomically; return both paths."""
     out_dir = Path(out_dir)
     j, m = out_dir / f"{stem}.json", out_dir / f"{stem}.md"
     atomic_write_text(j, json.dumps(payload, indent=2, default=float) + "\n")
     atomic_write_text(m, markdown + "\n")
+    from se3gym.outputs import wrote
+
+    wrote(j, m)
     return j, m

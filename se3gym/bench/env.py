@@ -22,7 +22,7 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=200, help="environment steps to time")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--replan", type=float, default=None, help="replan fraction (default: no replanning)")
-    parser.add_argument("--out", type=Path, default=RESULTS_DIR, help="output folder (default docs/results)")
+    parser.add_argument("--out", type=Path, default=RESULTS_DIR, help="output folder")
 
 
 def measure(env, steps: int, seed: int) -> dict:

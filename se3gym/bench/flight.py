@@ -41,7 +41,7 @@ def cases(duration: float | None = None) -> dict[str, tuple]:
 
 
 def build_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, default=RESULTS_DIR, help="output folder (default docs/results)")
+    parser.add_argument("--out", type=Path, default=RESULTS_DIR, help="output folder")
     parser.add_argument("--duration", type=float, default=None, help="cap every reference at this many seconds")
     parser.add_argument("--repeats", type=int, default=3, help="timing repeats per reference (best counts)")
 
@@ -93,6 +93,5 @@ def run(args: argparse.Namespace) -> int:
           "settle = time until the position error stays within 1 cm (after the step for `step`).\n\n"
           + table + "\n\n" + "\n".join(f"- `{k}`: {v['description']}" for k, v in results.items()))
     print(table)
-    j, m = write_results(args.out, "flight", payload, md)
-    print(f"wrote {j} and {m}")
+    write_results(args.out, "flight", payload, md)
     return 0

@@ -42,7 +42,7 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n-ref", type=int, default=3, help="problems solved by the reference optimizer (0: skip)")
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=RESULTS_DIR, help="output folder (default docs/results)")
+    parser.add_argument("--out", type=Path, default=RESULTS_DIR, help="output folder")
 
 
 def _best(fn, repeats: int) -> float:
@@ -172,6 +172,5 @@ def run(args: argparse.Namespace) -> int:
         f"(`GOMP_SPINCOUNT`): {result['openmp_spin_count'] or 'default'}; compiled kernels "
         f"(`se3gym.trajectory._kernels`): {'on' if result['compiled_kernels'] else 'off'} (the `_torch` rows: off).")
     print(md)
-    j, m = write_results(args.out, "generator", result, md)
-    print(f"wrote {j} and {m}")
+    write_results(args.out, "generator", result, md)
     return 0

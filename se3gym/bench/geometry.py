@@ -33,7 +33,7 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dtype", choices=sorted(DTYPES), default="float32")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: leave as is)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=RESULTS_DIR, help="output folder (default docs/results)")
+    parser.add_argument("--out", type=Path, default=RESULTS_DIR, help="output folder")
 
 
 def _time(fn, repeats: int) -> dict[str, float]:
@@ -121,6 +121,5 @@ def run(args: argparse.Namespace) -> int:
           f"({payload['machine']['cpu_count']} CPUs), torch {payload['machine']['torch']}; "
           f"1-min load average {load[0]:.1f} before, {load[1]:.1f} after.\n\n{table}")
     print(md)
-    j, m = write_results(args.out, "geometry", payload, md)
-    print(f"\nwrote {j} and {m}")
+    write_results(args.out, "geometry", payload, md)
     return 0

@@ -55,14 +55,15 @@ def add_common_args(parser: argparse.ArgumentParser, n_default: int, n_help: str
     parser.add_argument("--checkpoint", type=Path, default=None, help=checkpoint_help)
     parser.add_argument("--n", type=int, default=n_default, help=n_help)
     parser.add_argument("--seed", type=int, default=0, help="problem seed")
-    parser.add_argument("--out", type=Path, default=RESULTS_DIR, help="output folder (default docs/results)")
+    parser.add_argument("--out", type=Path, default=RESULTS_DIR, help="output folder")
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
 
 
 def build_parser(parser: argparse.ArgumentParser) -> None:
     add_common_args(parser, 30)
     parser.add_argument("--methods", default=",".join(METHODS), help="comma list of " + ", ".join(METHODS))
-    parser.add_argument("--families", default="W0,WH,WB,WC,WCB", help="comma list of metric families")
+    parser.add_argument("--families", nargs="+", default=["W0,WH,WB,WC,WCB"], metavar="F",
+                        help="metric families, comma- or space-separated")
     parser.add_argument("--max-iter", type=int, default=100, help="iteration budget of the baselines (paper: 100)")
     parser.add_argument("--opt-max-iter", type=int, default=1000,
                         help="SLSQP iteration budget of the reference optimizer rows (the yardstick is run to convergence)")
@@ -82,17 +83,23 @@ def command_line(runner: str, args: argparse.Namespace) -> str:
         flag = "--" + k.replace("_", "-")
         if isinstance(v, bool):
             parts += [flag] if v else []
+        elif isinstance(v, (list, tuple)):
+            parts += [flag, ",".join(str(x) for x in v)]
         elif v is not None:
             parts += [flag, str(v)]
     return " ".join(parts)
 
 
-def parse_list(text: str, allowed, what: str) -> list[str]:
-    items = [x.strip() for x in text.split(",") if x.strip()]
+def parse_list(text, allowed, what: str) -> list[str]:
+    """Names from ``allowed``: ``text`` a string or a list of strings, each comma- or
+    space-separated (``"W0,WH"``, ``["W0", "WH"]`` and ``["W0,WH", "WB"]`` all work, as in
+    ``se3gym data``)."""
+    tokens = [text] if isinstance(text, str) else list(text)
+    items = [x for t in tokens for x in str(t).replace(",", " ").split()]
     bad = [x for x in items if x not in allowed]
     if bad or not items:
-        raise ValueError(f"--{what} must be a comma list of {', '.join(allowed)}; got {text!r}")
-    return items
+        raise ValueError(f"--{what} must name some of {', '.join(allowed)} (comma- or space-separated); got {text!r}")
+    return list(dict.fromkeys(items))
 
 
 def load_generator(checkpoint):
@@ -300,7 +307,7 @@ class _Cache:
     def put(self, fam: str, m: str, rec: dict) -> dict:
         import json
 
-        from se3gym.bench.common import atomic_write_text
+        from se3gym._io import atomic_write_text
 
         self.data.setdefault(fam, {})[m] = rec
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -490,7 +497,7 @@ def run(args: argparse.Namespace) -> int:
     text = "\n".join(md)
     print(text)
     out = Path(args.out)
-    j, m = write_results(out, "methods", result, text)  # the results first: a plotting failure loses nothing
+    write_results(out, "methods", result, text)  # the results first: a plotting failure loses nothing
     cache.clear()
     hist = {METHODS[m]: {k: pooled[m][k] for k, _ in plots.HIST_FIGURES} for m in methods}
     plots.histograms(hist, out / "methods_hist.png", title="Per-sample figures, all families")
@@ -498,5 +505,4 @@ def run(args: argparse.Namespace) -> int:
         paths = _traj_paths(gen, families, args.traj_per_cell, args.seed, args.n_steps)
         plots.trajectory_grid(paths, families, PHASES, out / "methods_trajectories.png",
                               title="Ours: same end poses, metric family (rows) x phase (columns)")
-    print(f"wrote {j}, {m} and the PNGs")
     return 0

@@ -35,6 +35,9 @@ def _save(fig, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
     fig.savefig(path, format="png")
+    from se3gym.outputs import wrote
+
+    wrote(path)
     return path
 
 

@@ -138,6 +138,5 @@ def run(args: argparse.Namespace) -> int:
               "settings": settings(args),
               "load_average": load, "rows": rows, "solvers": solvers}
     print(md)
-    j, m = write_results(out, "speed", result, md)
-    print(f"wrote {j}, {m} and speed.png")
+    write_results(out, "speed", result, md)
     return 0

@@ -123,9 +123,15 @@ class Course:
     def from_dict(d: object, source: str = "course") -> "Course":
         if not isinstance(d, dict) or not isinstance(d.get("waypoints"), list) or not d["waypoints"]:
             raise ValueError(f"{source}: needs a non-empty list 'waypoints'")
+        unknown = set(d) - {"start", "waypoints"}
+        if unknown:
+            raise ValueError(f"{source}: unknown keys {sorted(unknown)}; a course has 'start' and 'waypoints'")
         start = d.get("start", {"position": [0.0, 0.0, 1.0], "yaw": 0.0})
         if not isinstance(start, dict) or "position" not in start:
             raise ValueError(f"{source}: 'start' must be a table with a 'position'")
+        unknown = set(start) - {"position", "yaw"}
+        if unknown:
+            raise ValueError(f"{source}: 'start' has unknown keys {sorted(unknown)}; it takes 'position' and 'yaw'")
         pos, yaw, tw, twd = [], [], [], []
         for k, w in enumerate(d["waypoints"]):
             if not isinstance(w, dict) or "position" not in w:
@@ -158,15 +164,40 @@ def load_course(path: str | Path) -> Course:
     return Course.from_dict(d, source=str(p))
 
 
+def check_random_course(start, leg, altitude) -> None:
+    """Refuse random-course settings that cannot give a valid course, naming the conflict: legs
+    within (0, :data:`MAX_SEGMENT`], an altitude range above the floor (:data:`MIN_ALTITUDE`) that
+    holds the start."""
+    start = np.asarray(start, dtype=float)
+    if start.shape != (3,) or not np.all(np.isfinite(start)):
+        raise ValueError(f"random course: start must be 3 finite numbers [m], got {start.tolist()}")
+    lo, hi = (float(v) for v in leg)
+    if not 1e-3 <= lo <= hi <= MAX_SEGMENT:
+        raise ValueError(f"random course: leg lengths {(lo, hi)} m must satisfy 0.001 <= lo <= hi <= "
+                         f"{MAX_SEGMENT} m (the longest segment one plan covers)")
+    a_lo, a_hi = (float(v) for v in altitude)
+    if not MIN_ALTITUDE <= a_lo <= a_hi:
+        raise ValueError(f"random course: altitude range {(a_lo, a_hi)} m must satisfy {MIN_ALTITUDE} <= lo <= hi "
+                         f"(below {MIN_ALTITUDE} m the vehicle touches the floor)")
+    if not a_lo <= start[2] <= a_hi:
+        raise ValueError(f"random course: the start altitude {start[2]:.3f} m lies outside the altitude range "
+                         f"{(a_lo, a_hi)} m")
+
+
 def random_course(K: int = 4, seed: int = 0, *, start=(0.0, 0.0, 1.0), leg=(0.35, 0.6),
                   altitude=(0.6, 1.4), max_turn: float = math.pi / 2) -> Course:
     """A seeded random course of ``K`` waypoints.
 
-    Each leg has a length uniform in ``leg`` [m] in a random direction (elevation within ±30°),
-    kept inside ``altitude`` [m]; the heading turns by a uniform angle in ``±max_turn`` [rad] per leg.
+    Each leg has a length uniform in ``leg`` [m] in a random direction (elevation within ±30°);
+    every waypoint stays inside ``altitude`` [m]: a leg that would leave it is mirrored in height,
+    and if that leaves it too, its climb is clipped to the range (the leg keeps its length). The
+    heading turns by a uniform angle in ``±max_turn`` [rad] per leg. Settings that cannot give a
+    valid course raise ``ValueError`` (:func:`check_random_course`).
     """
-    if not isinstance(K, int) or K < 1:
+    if isinstance(K, bool) or not isinstance(K, (int, np.integer)) or K < 1:
         raise ValueError(f"K must be an int >= 1, got {K!r}")
+    K = int(K)
+    check_random_course(start, leg, altitude)
     rng = np.random.default_rng(seed)
     p = np.asarray(start, dtype=float)
     yaw = 0.0
@@ -177,7 +208,13 @@ def random_course(K: int = 4, seed: int = 0, *, start=(0.0, 0.0, 1.0), leg=(0.35
         d = length * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
         if not altitude[0] <= p[2] + d[2] <= altitude[1]:
             d[2] = -d[2]
+        if not altitude[0] <= p[2] + d[2] <= altitude[1]:  # narrow range: clip the climb, keep the length
+            dz = float(np.clip(p[2] + d[2], altitude[0], altitude[1]) - p[2])
+            h = math.hypot(d[0], d[1])
+            d[:2] *= math.sqrt(max(length**2 - dz**2, 0.0)) / max(h, 1e-12)
+            d[2] = dz
         p = p + d
+        p[2] = min(max(p[2], altitude[0]), altitude[1])  # rounding of the sums above
         yaw += rng.uniform(-max_turn, max_turn)
         pos.append(p.copy())
         yaws.append(yaw)
@@ -208,3 +245,26 @@ def pass_through_twists(course: Course, speed: float = 0.15) -> tuple[np.ndarray
         if np.all(np.isfinite(course.twist_dots[k])):
             dxi[k] = course.twist_dots[k]
     return xi, dxi
+
+
+def check_twist_limits(course: Course, limits, units) -> None:
+    """Refuse given boundary twists beyond the generator's dynamic limits (which it would otherwise
+    have to clamp): ``limits`` a :class:`~se3gym.problem.Limits`-like object with ``bounds(order)``
+    in planning units, ``units`` the :class:`~se3gym.envs.units.PlanningUnits`. The error names the
+    waypoint, the part and both values in SI."""
+    import torch
+
+    ell = float(units.length)
+    for name, arr, order, unit in (("twist", course.twists, 0, ("rad/s", "m/s")),
+                                   ("twist_dot", course.twist_dots, 1, ("rad/s^2", "m/s^2"))):
+        b_ang, b_lin = limits.bounds(order)
+        for k in range(course.K):
+            if not np.all(np.isfinite(arr[k])):
+                continue
+            xi = units.twist_to_planning(torch.as_tensor(arr[k], dtype=torch.float64)).numpy()
+            for part, sl, b, scale, u in (("angular", slice(0, 3), b_ang, 1.0, unit[0]),
+                                          ("linear", slice(3, 6), b_lin, ell, unit[1])):
+                n = float(np.linalg.norm(xi[sl]))
+                if n > b * (1.0 + 1e-9):
+                    raise ValueError(f"waypoint {k + 1}: the {part} part of its {name} has norm {n * scale:.4g} {u}, "
+                                     f"beyond the generator's limit {b * scale:.4g} {u}")

@@ -16,7 +16,7 @@ from gymnasium import spaces
 import quad_sim
 from quad_sim.flatness import reference_from_twist
 from quad_sim.flight import concatenate_logs
-from se3gym.envs.course import Course, pass_through_twists, random_course
+from se3gym.envs.course import Course, check_random_course, check_twist_limits, pass_through_twists, random_course
 from se3gym.envs.segment import feasibility, propose, resolve_generator
 from se3gym.envs.synthesis import restrict
 from se3gym.envs.units import QUAD_LENGTH_UNIT, PlanningUnits
@@ -56,10 +56,14 @@ class WaypointsConfig:
         plan_dt: sample step of the flat reference built from a plan [s].
         dt_control: control period of the simulator [s].
         divergence_bound: tracking error that counts as a crash [m].
+        max_steps_per_waypoint: the episode is truncated after this many steps per waypoint of
+            its course (tries at each waypoint, on average) [-]; 64 steps for the default 4 waypoints.
         w_progress [1/m], w_waypoint [-], w_tracking [1/m], w_violation [-], w_time [1/s],
             w_crash [-]: reward weights (class docstring).
         violation_cap: the violation sum of one segment is capped here [-] (absurd plans would
             otherwise give rewards of -1e3 and more).
+        tracking_cap: the RMS tracking error of one segment counts up to this [m] in the tracking
+            term, for the same reason.
         tilt_limit: tilt of the planned thrust axis counted as a violation beyond this [rad].
         rate_limit: planned body rate counted as a violation beyond this [rad/s].
         obs_clip: observations are clipped to +-obs_clip.
@@ -82,6 +86,7 @@ class WaypointsConfig:
     plan_dt: float = 0.01
     dt_control: float = 0.002
     divergence_bound: float = 0.5
+    max_steps_per_waypoint: int = 16
     w_progress: float = 2.0
     w_waypoint: float = 1.0
     w_tracking: float = 10.0
@@ -89,6 +94,7 @@ class WaypointsConfig:
     w_time: float = 0.2
     w_crash: float = 10.0
     violation_cap: float = 5.0
+    tracking_cap: float = 0.5
     tilt_limit: float = 0.6
     rate_limit: float = 6.0
     obs_clip: float = 50.0
@@ -97,6 +103,10 @@ class WaypointsConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.n_waypoints, int) or not 1 <= self.n_waypoints <= 64:
             raise ValueError(f"WaypointsConfig.n_waypoints must be an int in 1..64, got {self.n_waypoints!r}")
+        if (isinstance(self.max_steps_per_waypoint, bool) or not isinstance(self.max_steps_per_waypoint, int)
+                or self.max_steps_per_waypoint < 1):
+            raise ValueError(f"WaypointsConfig.max_steps_per_waypoint must be an int >= 1, got "
+                             f"{self.max_steps_per_waypoint!r}")
         if not isinstance(self.n_lookahead, int) or self.n_lookahead < 1:
             raise ValueError(f"WaypointsConfig.n_lookahead must be an int >= 1, got {self.n_lookahead!r}")
         object.__setattr__(self, "leg", _pair(self.leg, "leg"))
@@ -106,7 +116,7 @@ class WaypointsConfig:
             raise ValueError(f"WaypointsConfig.start must be 3 finite numbers [m], got {self.start!r}")
         object.__setattr__(self, "start", start)
         positive = ("pass_speed", "length_unit", "reach_radius", "plan_dt", "dt_control", "divergence_bound",
-                    "tilt_limit", "rate_limit", "obs_clip", "max_turn", "violation_cap")
+                    "tilt_limit", "rate_limit", "obs_clip", "max_turn", "violation_cap", "tracking_cap")
         for name in positive + ("residual_scale_c", "residual_scale_tau"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and (v > 0 or (v == 0 and name not in positive))):
@@ -117,18 +127,24 @@ class WaypointsConfig:
                 raise ValueError(f"WaypointsConfig.{name} must be a finite weight >= 0, got {v!r}")
         if self.replan_fraction is not None and not 0.0 < self.replan_fraction < 1.0:
             raise ValueError(f"WaypointsConfig.replan_fraction must be in (0, 1) or None, got {self.replan_fraction!r}")
+        try:  # a config whose random courses would make reset() raise is refused here
+            check_random_course(self.start, self.leg, self.altitude)
+        except ValueError as exc:
+            raise ValueError(f"WaypointsConfig: {exc}") from None
         if len(self.render_size) != 2 or min(self.render_size) < 16:
             raise ValueError(f"WaypointsConfig.render_size must be (width, height) >= 16 px, got {self.render_size!r}")
 
 
-def _clamp_rates(xi: torch.Tensor, bounds: tuple[float, float]) -> torch.Tensor:
-    """Scale the angular and linear parts of (6,) ``xi`` radially into their bounds."""
-    out = xi.clone()
+def _clamp_rates(xi: torch.Tensor, bounds: tuple[float, float]) -> tuple[torch.Tensor, bool]:
+    """Scale the angular and linear parts of (6,) ``xi`` radially into their bounds; (twist, whether
+    it was clamped)."""
+    out, clamped = xi.clone(), False
     for sl, b in ((slice(0, 3), bounds[0]), (slice(3, 6), bounds[1])):
         n = float(out[sl].norm())
         if n > b:
             out[sl] *= b / n
-    return out
+            clamped = True
+    return out, clamped
 
 
 class SE3WaypointsEnv(gym.Env):
@@ -137,8 +153,15 @@ class SE3WaypointsEnv(gym.Env):
     Each step is one segment: the generator proposes free coefficients ``c_f`` (6 x n_f) and a raw
     duration ``tau`` from the vehicle's state to the next waypoint; the action adds residuals; the
     completed plan is flown in MuJoCo by the geometric SE(3) controller (optionally replanned at
-    ``replan_fraction`` of the segment: a new proposal from the flown state, the same residual added). A waypoint counts as reached when the segment ends within
-    ``reach_radius``; otherwise the next step flies to it again. Truncation is ``TimeLimit``'s job.
+    ``replan_fraction`` of the segment: a new proposal from the flown state, the same residual
+    added). A waypoint counts as reached when the segment ends within ``reach_radius``; otherwise
+    the next step flies to it again. The episode is truncated after ``max_steps_per_waypoint * K``
+    steps for a course of K waypoints. Randomness (the random course, sensor noise) is drawn from
+    the env's ``np_random``: ``reset(seed=s)`` gives the same episode for the same ``s``.
+
+    When the flown state's twist lies beyond the generator's limits, the next proposal starts from
+    it clamped into them; ``info["clamped_twist"]`` says so. A course given in ``reset`` options
+    whose twists exceed the limits is refused.
 
     | Action (Box [-1, 1], shape 6 n_f + 1) | residual                                       | unit          |
     |---------------------------------------|------------------------------------------------|---------------|
@@ -159,7 +182,7 @@ class SE3WaypointsEnv(gym.Env):
     |-----------------------------------------------|------------------------------------------------|
     | progress                                      | w_progress * (distance to the target before - after) [m] |
     | waypoint                                      | w_waypoint if the target was reached           |
-    | tracking                                      | -w_tracking * RMS tracking error of the segment [m] |
+    | tracking                                      | -w_tracking * min(RMS tracking error of the segment, tracking_cap) [m] |
     | violation                                     | -w_violation * min(saturation share + margin deficits + tilt/rate excess, violation_cap) |
     | time                                          | -w_time * flown segment time [s]               |
     | crash                                         | -w_crash on a crash (terminates; ``info["crash_reason"]``) |
@@ -168,7 +191,9 @@ class SE3WaypointsEnv(gym.Env):
         generator: ``"pretrained" | "stage1" | "stage2"``, a checkpoint path or a ``Generator``.
         config: :class:`WaypointsConfig`; keyword overrides of its fields go in ``**overrides``.
         render_mode: ``"rgb_array"`` (MuJoCo offscreen; needs ``MUJOCO_GL=egl`` or ``osmesa`` headless)
-            or ``"rerun"`` (``render()`` writes the episode so far to ``rrd_path`` and returns it).
+            or ``"rerun"`` (``render()`` writes the episode so far to ``rrd_path`` and returns it;
+            right after ``reset`` the start state and the course). Headless, ``rgb_array`` picks the
+            EGL backend when ``MUJOCO_GL`` is not set (``quad_sim``).
         rrd_path: where the Rerun mode writes [path].
         quad: the vehicle (default ``Quadrotor.crazyflie()``); disturbance: ``quad_sim.Disturbance``.
         torch_threads: if given, ``torch.set_num_threads`` in this process (vector-env workers).
@@ -228,9 +253,13 @@ class SE3WaypointsEnv(gym.Env):
             return random_course(int(K), seed=int(self.np_random.integers(2**31)), start=c.start, leg=c.leg,
                                  altitude=c.altitude, max_turn=c.max_turn)
         if isinstance(course, dict):
-            return Course.from_dict(course, source="reset option 'course'")
+            course = Course.from_dict(course, source="reset option 'course'")
         if not isinstance(course, Course):
             raise ValueError(f"reset option 'course' must be a Course or a course dict, got {type(course).__name__}")
+        try:
+            check_twist_limits(course, self.limits, self.units)
+        except ValueError as exc:
+            raise ValueError(f"reset option 'course': {exc}") from None
         return course
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -239,8 +268,9 @@ class SE3WaypointsEnv(gym.Env):
         self._xiT, self._dxiT = pass_through_twists(course, self.cfg.pass_speed)
         self._goals = course.poses()
         g = course.start_pose()
-        self.sim.reset(g[:3, 3], g[:3, :3], np.zeros(3), np.zeros(3))
+        self.sim.reset(g[:3, 3], g[:3, :3], np.zeros(3), np.zeros(3), rng=self.np_random)
         self._target, self._dxi_plan, self._time, self._logs = 0, torch.zeros(6, dtype=_F64), 0.0, []
+        self._steps, self._max_steps = 0, self.cfg.max_steps_per_waypoint * course.K
         self._proposal = self._propose()
         return self._obs(), self._info_reset()
 
@@ -260,9 +290,10 @@ class SE3WaypointsEnv(gym.Env):
         xiT = u.twist_to_planning(torch.as_tensor(self._xiT[k], dtype=_F64))
         dxiT = u.twist_to_planning(torch.as_tensor(self._dxiT[k], dtype=_F64))
         b0, b1 = self.limits.bounds(0), self.limits.bounds(1)
-        bd = Boundary(torch.eye(4, dtype=_F64)[None], rel[None], _clamp_rates(xi0, b0)[None],
-                      _clamp_rates(xiT, b0)[None], _clamp_rates(self._dxi_plan, b1)[None],
-                      _clamp_rates(dxiT, b1)[None])
+        parts = [_clamp_rates(xi0, b0), _clamp_rates(xiT, b0), _clamp_rates(self._dxi_plan, b1),
+                 _clamp_rates(dxiT, b1)]
+        self._clamped = any(c for _, c in parts)
+        bd = Boundary(torch.eye(4, dtype=_F64)[None], rel[None], *(x[None] for x, _ in parts))
         return propose(self.gen, bd, self.W, refine=self.cfg.refine)
 
     def _obs(self) -> np.ndarray:
@@ -284,7 +315,7 @@ class SE3WaypointsEnv(gym.Env):
         return np.clip(np.nan_to_num(obs, nan=0.0), -cfg.obs_clip, cfg.obs_clip).astype(np.float32)
 
     def _info_reset(self) -> dict:
-        return {"waypoint": 0, "n_waypoints": self.course.K, "is_success": False}
+        return {"waypoint": 0, "n_waypoints": self.course.K, "is_success": False, "clamped_twist": self._clamped}
 
     # --- one segment ---------------------------------------------------------------------------
     def _check_action(self, action) -> np.ndarray:
@@ -315,12 +346,14 @@ class SE3WaypointsEnv(gym.Env):
     def step(self, action):
         if self.course is None:
             raise RuntimeError("SE3WaypointsEnv.step() before reset()")
-        if self.sim.crashed or self._target >= self.course.K:
+        if self.sim.crashed or self._target >= self.course.K or self._steps >= self._max_steps:
             raise RuntimeError("the episode is over; call reset()")
         a, cfg = self._check_action(action), self.cfg
         dc = torch.as_tensor(cfg.residual_scale_c * a[:-1].reshape(6, self.n_out), dtype=_F64)
         dtau = float(cfg.residual_scale_tau * a[-1])
         k = self._target
+        clamped = self._clamped  # of the proposal this step flies
+        self._steps += 1
         goal = self._goals[k][:3, 3]
         x_before = self.sim.state().position
         logs, feas, crash_reason = [], [], None
@@ -332,6 +365,7 @@ class SE3WaypointsEnv(gym.Env):
                 feas += fs
                 if not self.sim.crashed:
                     self._proposal = self._propose()
+                    clamped = clamped or self._clamped
                     poly = self._proposal.plan(dc, dtau)[0]
             if not self.sim.crashed:
                 lg, fs = self._fly(poly)
@@ -360,11 +394,13 @@ class SE3WaypointsEnv(gym.Env):
         if crash_reason is not None:
             self.sim.crash_reason = self.sim.crash_reason or crash_reason
         terminated = done or crash_reason is not None
+        truncated = not terminated and self._steps >= self._max_steps
         reward = float(sum(terms.values()))
         info = {"waypoint": self._target, "n_waypoints": self.course.K, "reached": reached,
                 "crashed": crash_reason is not None, "crash_reason": crash_reason, "reward_terms": terms,
-                "is_success": bool(done and crash_reason is None), "course_time": self._time, **seg}
-        return self._obs(), reward, terminated, False, info
+                "is_success": bool(done and crash_reason is None), "course_time": self._time,
+                "clamped_twist": clamped, "steps": self._steps, "max_steps": self._max_steps, **seg}
+        return self._obs(), reward, terminated, truncated, info
 
     def _reward_terms(self, x_before, x_after, goal, log, feas, reached, crash_reason):
         cfg = self.cfg
@@ -381,7 +417,7 @@ class SE3WaypointsEnv(gym.Env):
                      + max(0.0, f["tilt"] - cfg.tilt_limit) + max(0.0, f["max_rate"] / cfg.rate_limit - 1.0))
         viol = min(viol, cfg.violation_cap)
         terms = {"progress": cfg.w_progress * (d0 - d1), "waypoint": cfg.w_waypoint * float(reached),
-                 "tracking": -cfg.w_tracking * rms, "violation": -cfg.w_violation * viol,
+                 "tracking": -cfg.w_tracking * min(rms, cfg.tracking_cap), "violation": -cfg.w_violation * viol,
                  "time": -cfg.w_time * dt_seg, "crash": -cfg.w_crash * float(crash_reason is not None)}
         seg = {"segment_time": dt_seg, "rms_tracking_error": rms, "max_tracking_error": mx,
                "saturation_share": sat, "violation": viol, "feasibility": f, "distance_to_target": d1}
@@ -392,15 +428,19 @@ class SE3WaypointsEnv(gym.Env):
         if self.render_mode == "rgb_array":
             import mujoco
 
+            if self.course is None:
+                raise RuntimeError("SE3WaypointsEnv.render() before reset()")
+
             cam = mujoco.MjvCamera()
             cam.lookat[:] = self.sim.state().position
             cam.distance, cam.azimuth, cam.elevation = 1.2, 135.0, -25.0
             w, h = self.cfg.render_size
             return self.sim.render(w, h, camera=cam)
         if self.render_mode == "rerun":
-            if not self._logs:
-                raise RuntimeError("nothing to record yet: step the environment first")
-            return concatenate_logs(self._logs).to_rerun(self.rrd_path, waypoints=self.course.positions)
+            if self.course is None:
+                raise RuntimeError("SE3WaypointsEnv.render() before reset()")
+            log = concatenate_logs(self._logs) if self._logs else self.sim.state_log()
+            return log.to_rerun(self.rrd_path, waypoints=self.course.positions)
         return None
 
     def close(self) -> None:

@@ -4,6 +4,6 @@
 batched :class:`~se3gym.trajectory.TwistPolynomial` (``return_info=True`` adds a ``PlanInfo``).
 """
 from se3gym.generator.model import Generator, GeneratorConfig
-from se3gym.generator.plan import OutOfDistributionWarning, PlanInfo
+from se3gym.generator.plan import OutOfDistributionWarning, PlanInfo, RefinementWarning
 
-__all__ = ["Generator", "GeneratorConfig", "OutOfDistributionWarning", "PlanInfo"]
+__all__ = ["Generator", "GeneratorConfig", "OutOfDistributionWarning", "PlanInfo", "RefinementWarning"]

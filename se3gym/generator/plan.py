@@ -54,6 +54,11 @@ class OutOfDistributionWarning(UserWarning):
     """Boundary data or a metric outside what the generator was trained on."""
 
 
+class RefinementWarning(UserWarning):
+    """The terminal-pose refinement stopped at its iteration limit above its tolerance for some
+    problems (their plans end off the goal by ``PlanInfo.pose_error``)."""
+
+
 @dataclass
 class PlanInfo:
     """What :func:`plan` did, per problem (batch shape ``...``).
@@ -183,7 +188,8 @@ def plan(gen, boundary: Boundary, W: Tensor, refine: bool | str = False, return_
         return_info: also return a :class:`PlanInfo`.
         tol: refinement target for ``|log(gT^-1 g_hat_T)|_W^2``.
         max_iter: refinement iteration limit.
-        warn: emit an :class:`OutOfDistributionWarning` when a problem is flagged.
+        warn: emit an :class:`OutOfDistributionWarning` when a problem is flagged, and one
+            :class:`RefinementWarning` per call when a refined plan did not reach ``tol``.
         jacobian: refinement Jacobian, ``"linearized"`` (fast) or ``"autograd"`` (exact, slow).
         polish_iterations: constrained Gauss-Newton steps of ``refine="energy"|"optimal"``, in
             each of its two phases (without, then with the limit penalty; default
@@ -218,6 +224,14 @@ def warm_up(gen) -> float:
     goal = se3.exp(torch.tensor([[0.1, 0.0, 0.0, 0.5, 0.0, 0.0]], dtype=dtype))
     gen.plan(Boundary.rest(eye, goal), torch.eye(6, dtype=dtype)[None], refine=True, warn=False).poses(gen.cfg.n_steps)
     return time.perf_counter() - t0
+
+
+def kernels_cached() -> bool | None:
+    """Whether the planning kernels :func:`warm_up` compiles are in numba's disk cache already (so
+    the warm-up is quick); None where that cannot be told."""
+    from se3gym.generator import _feature_kernels, _refine_kernel
+
+    return _kernels.disk_cached(_kernels, _refine_kernel, _feature_kernels)
 
 
 def _warn_ood(flags: dict, batch: torch.Size, device, warn: bool) -> Tensor:
@@ -459,6 +473,11 @@ def _propose(gen, boundary: Boundary, W: Tensor, refine, tol: float, max_iter: i
             out["T"] = T_new.to(c.dtype)
             out["tau"] = inverse_softplus((out["T"] - T_EPS).clamp_min(1e-12)).to(c.dtype)
         errors = res.initial_error.to(c.dtype), res.pose_error.to(c.dtype), res.iterations, res.converged
+        if warn and not bool(res.converged.all()):
+            bad = ~res.converged
+            warnings.warn(f"{int(bad.sum())} of {bad.numel()} refined plans did not reach the pose tolerance {tol:g} "
+                          f"in {max_iter} iterations (largest pose error {float(res.pose_error[bad].max()):.3g}); "
+                          "raise max_iter or see PlanInfo.converged", RefinementWarning, stacklevel=4)
     elif measure:
         poly = TwistPolynomial.from_normalized(gen.coefficients(c, bd_f, out["T"], out["log_g"]), out["T"])
         raw_err = pose_error(poly.end_pose(gen.cfg.n_steps), g_goal, W_f)

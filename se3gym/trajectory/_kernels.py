@@ -63,6 +63,23 @@ def serves(*tensors) -> bool:
     return enabled() and all(t.device.type == "cpu" and _series._plain(t) for t in tensors)
 
 
+def disk_cached(*modules) -> bool | None:
+    """Whether numba's disk cache already holds every compiled kernel of ``modules`` (default:
+    this one), i.e. whether their first use loads rather than compiles; None where that cannot be
+    told (numba missing, kernels off, or a numba whose cache layout is unknown)."""
+    import sys
+
+    if not enabled():
+        return None
+    mods = modules or (sys.modules[__name__],)
+    try:
+        paths = [d._cache._cache_file._index_path for m in mods for d in vars(m).values()
+                 if isinstance(d, numba.core.registry.CPUDispatcher)]
+    except AttributeError:  # numba's private cache layout changed
+        return None
+    return bool(paths) and all(os.path.exists(p) for p in paths)
+
+
 @contextlib.contextmanager
 def torch_paths():
     """Within the block, every call takes the torch paths (the reference; tests and benchmarks

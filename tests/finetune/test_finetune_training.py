@@ -147,6 +147,8 @@ def test_shipped_configs_parse():
 
     c1 = load_stage1(ASSETS / "configs" / "finetune_stage1.toml")
     c2 = load_stage2(ASSETS / "configs" / "finetune_stage2.toml")
-    assert c1.finetune.init == "assets/generator.pt" and c1.finetune.export == "assets/generator_quad_stage1.pt"
-    assert c2.finetune.init == c1.finetune.export and c2.finetune.export == "assets/generator_quad_stage2.pt"
+    # the shipped configs start from the shipped models and never export over them (runs/...)
+    assert c1.finetune.init == "assets/generator.pt" and c2.finetune.init == "assets/generator_quad_stage1.pt"
+    for c in (c1, c2):
+        assert c.finetune.export.startswith("runs/") and c.finetune.out_dir.startswith("runs/")
     assert c2.quad.lambda0["align"] > c2.quad.lambda0["rate"]

@@ -109,6 +109,9 @@ def test_cli(reference, tmp_path, capsys):
     assert rc == 0
     assert _files(out) == _files(reference)
     assert "wrote" in capsys.readouterr().out
-    assert main(["data", "--out", str(out), "--n", "0", "--no-progress"]) == 2
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as exc:  # argparse's message and exit status 2
+        main(["data", "--out", str(out), "--n", "0", "--no-progress"])
+    assert exc.value.code == 2 and "--n: must be >= 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
         main(["data", "--out", str(out), "--n", "3", "--families", "WX"])
+    assert exc.value.code == 2 and "WX" in capsys.readouterr().err
