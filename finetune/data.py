@@ -217,6 +217,8 @@ def sample_quad_problems(n: int, params, cfg: QuadDataConfig | None = None, seed
     counts = [n // len(cfg.phases) + (1 if i < n % len(cfg.phases) else 0) for i in range(len(cfg.phases))]
     parts = []
     for phase, k in zip(cfg.phases, counts):
+        if k == 0:  # fewer problems than phases
+            continue
         got, need = [], k
         for _ in range(max_rounds):
             if need <= 0:

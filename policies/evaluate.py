@@ -20,7 +20,7 @@ METRICS = ("return", "success", "course_time", "tracking_error", "violation", "w
 
 
 def run_episodes(env, policy, seeds) -> list[dict]:
-    """Episodes of ``env`` (a TimeLimit-wrapped SE3Waypoints env) on ``seeds``; ``policy`` an SB3 model
+    """Episodes of ``env`` (an SE3Waypoints env; it truncates itself) on ``seeds``; ``policy`` an SB3 model
     (deterministic) or None for the zero residual. One dict per episode."""
     out = []
     zero = np.zeros(env.action_space.shape, dtype=np.float32)

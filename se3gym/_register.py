@@ -1,8 +1,10 @@
 """Register ``SE3Waypoints-v0`` with Gymnasium on ``import se3gym`` without importing Gymnasium.
 
-``se3gym.geometry`` must stay free of gymnasium/mujoco (STYLE.md), yet ``import se3gym`` followed by
+``se3gym.geometry`` must stay free of gymnasium/mujoco (``docs/design.md``), yet ``import se3gym`` followed by
 ``gymnasium.make("SE3Waypoints-v0")`` must work. So: if gymnasium is already imported, register now;
 otherwise a post-import hook registers the moment gymnasium's own import finishes.
+(Gymnasium 1.x has no entry-point plugin loading any more, so an installed package cannot register
+itself before it is imported; ``gymnasium.make("se3gym:SE3Waypoints-v0")`` imports it.)
 """
 from __future__ import annotations
 
@@ -12,7 +14,9 @@ import sys
 
 ENV_ID = "SE3Waypoints-v0"
 ENTRY_POINT = "se3gym.envs.waypoints:SE3WaypointsEnv"
-MAX_EPISODE_STEPS = 64
+#: No ``TimeLimit``: the env truncates itself after ``max_steps_per_waypoint x K`` steps, so the
+#: limit scales with the course (``gymnasium.make(..., max_episode_steps=N)`` still adds one).
+MAX_EPISODE_STEPS = None
 
 
 def register_envs() -> None:

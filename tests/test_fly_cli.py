@@ -58,6 +58,8 @@ def test_fly_on_shipped_defaults(tmp_path):
     assert not res["crashed"]
     assert 0 < res["rms_tracking_error"] <= res["max_tracking_error"] < 0.05
     assert res["total_time"] > 0 and res["plan_ms_per_segment"] > 0
+    assert res["refine_not_converged"] == 0  # every refined plan reached its pose tolerance
+    assert f"wrote {tmp_path / 'flight.rrd'}" in out.stdout.splitlines()
     counts = _chunks(tmp_path / "flight.rrd")
     assert any("body" in e for e in counts) and sum(counts.values()) > 100
 

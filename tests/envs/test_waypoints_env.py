@@ -201,7 +201,7 @@ def test_registered_on_import_gymnasium_first(ckpt):
     """``import gymnasium`` before ``import se3gym`` (the other order runs in the rgb_array test)."""
     code = ("import gymnasium\nimport se3gym\n"
             f"env = gymnasium.make('SE3Waypoints-v0', generator={str(ckpt)!r}, n_waypoints=1)\n"
-            "env.reset(seed=0)\nassert env.spec.max_episode_steps == 64\nprint('ok')")
+            "env.reset(seed=0)\nassert env.spec.max_episode_steps is None\nprint('ok')")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().endswith("ok")
@@ -224,7 +224,7 @@ def test_rgb_array_render_and_registration_se3gym_first(ckpt):
     when MuJoCo can make no GL context here)."""
     code = ("import numpy as np, se3gym, gymnasium\n"
             f"env = gymnasium.make('SE3Waypoints-v0', generator={str(ckpt)!r}, render_mode='rgb_array', "
-            "render_size=(64, 48))\nassert env.spec.max_episode_steps == 64\n"
+            "render_size=(64, 48))\nassert env.spec.max_episode_steps is None\n"
             "env.reset(seed=0)\ntry:\n    img = env.render()\nexcept RuntimeError as e:\n    print('NOGL', e); raise SystemExit(0)\n"
             "assert img.shape == (48, 64, 3) and img.dtype == np.uint8 and img.std() > 0\nprint('ok')")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120,
