@@ -99,6 +99,9 @@ def run(args: argparse.Namespace) -> int:
     check_dir(ft.out_dir, stems=["last", "log"], force=args.force, what="run folder (finetune.out_dir)")
     if ft.export:
         check_file(ft.export, force=args.force, what="export (finetune.export)")
+    import torch
+
+    torch.set_num_threads(ft.threads)  # the run's thread count: set here, by the command
     metrics, _ = train_stage(cfg, resume=not args.no_resume)
     wrote(*(Path(ft.out_dir) / n for n in ("last.pt", "log.csv") if (Path(ft.out_dir) / n).exists()), ft.export or None)
     print(json.dumps(metrics, default=float))

@@ -33,7 +33,7 @@ from torch import Tensor
 from quad_sim.flatness import flat_to_state
 from se3gym.envs.units import PlanningUnits
 from se3gym.generator.data import FAMILIES, PHASES, ProblemSet, rate_score
-from se3gym.solvers.report import Limits
+from se3gym.problem import Limits
 
 _POS_ORDERS = 5  # position, velocity, acceleration, jerk, snap at each end -> degree 9
 _YAW_ORDERS = 3  # heading, rate, rate derivative at each end -> degree 5

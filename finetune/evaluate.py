@@ -88,7 +88,7 @@ def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, wa
     """Evaluate each checkpoint of ``paths`` (name -> file); write ``finetune.{md,json}`` under
     ``out_dir`` (None: do not write). Returns the payload."""
     import quad_sim
-    from se3gym.bench.common import machine_info
+    from se3gym.results import machine_info
 
     quad = quad_sim.Quadrotor.crazyflie()
     lim = limits or QuadLimits.from_params(quad.params)
@@ -111,7 +111,7 @@ def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, wa
     payload = {"n_problems": n_problems, "held_out_seed": HELD_OUT_SEED, "waypoints": list(waypoints),
                "limits": lim.as_dict(), "results": results, "targets": targets(results), "machine": machine_info()}
     if out_dir is not None:
-        from se3gym.bench.common import write_results
+        from se3gym.results import write_results
 
         write_results(Path(out_dir), "finetune", payload, markdown(payload))
     return payload
@@ -134,7 +134,7 @@ def targets(results: dict) -> dict:
 
 def markdown(payload: dict) -> str:
     """The Markdown report of :func:`evaluate_checkpoints`'s payload."""
-    from se3gym.bench.common import markdown_table
+    from se3gym.results import markdown_table
 
     res = payload["results"]
     names = list(res)

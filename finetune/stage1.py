@@ -100,8 +100,7 @@ def run_finetune(fc: FinetuneConfig, data: QuadDataConfig, make_objective, *, st
         make_objective: ``gen -> Objective`` (stage 1: :class:`Objective`).
         stage: "stage1" | "stage2", written into the checkpoint meta.
     """
-    torch.set_num_threads(fc.threads)
-    dtype = _dtype(fc.dtype)
+    dtype = _dtype(fc.dtype)  # (thread policy is the caller's: the command sets fc.threads)
     out = Path(fc.out_dir)
     last, log_path = out / "last.pt", out / "log.csv"
     gen = Generator.load(fc.init).to(dtype)
@@ -208,7 +207,9 @@ def load_sections(path: str | Path, allowed: set[str]) -> dict:
     """A TOML config as a dict (``FileNotFoundError`` / ``ValueError`` naming the file)."""
     import tomllib
 
-    path = Path(path)
+    from se3gym.paths import resolve
+
+    path = resolve(path)  # "assets/configs/..." finds the shipped config from any folder
     if not path.exists():
         raise FileNotFoundError(f"fine-tuning config not found: {path}")
     with open(path, "rb") as f:

@@ -23,7 +23,7 @@ def card_markdown(model_name: str, train: dict, ev: dict, num_timesteps: int | N
                   note: str | None = None) -> str:
     """The card text from a ``train_config.json`` dict, an ``rl_eval.json`` dict, the model's own
     step count and an optional free-text note."""
-    from se3gym.bench.common import markdown_table
+    from se3gym.results import markdown_table
 
     t, p = train["train"], train["policy"]
     if "comparison" not in ev:

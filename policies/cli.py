@@ -87,6 +87,9 @@ def run(args: argparse.Namespace) -> int:
                           generator=args.generator, env=env, eval_freq=args.eval_freq,
                           n_eval_episodes=args.eval_episodes, checkpoint_freq=args.checkpoint_freq,
                           out_dir=args.out, progress_bar=not args.no_progress, init=args.init)
+        import torch
+
+        torch.set_num_threads(cfg.torch_threads)  # this process's threads: set by the command
         path = train(cfg, policy)
         wrote(*sorted(p for p in Path(args.out).rglob("*") if p.is_file()))
         print(json.dumps({"model": str(path), "timesteps": args.timesteps, "algo": args.algo}))

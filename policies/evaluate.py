@@ -80,7 +80,7 @@ def _sha256(generator) -> str | None:
 
 
 def _markdown(payload: dict) -> str:
-    from se3gym.bench.common import markdown_table
+    from se3gym.results import markdown_table
 
     rows = []
     for name in payload["summaries"]:
@@ -108,7 +108,7 @@ def evaluate(policy_path: str | Path | None, generator="pretrained", *, n_episod
 
     import se3gym  # noqa: F401  (registers the env)
     from policies.residual import load_model
-    from se3gym.bench.common import machine_info, write_results
+    from se3gym.results import machine_info, write_results
     from se3gym.envs.segment import resolve_generator
 
     if not isinstance(n_episodes, int) or n_episodes < 1:

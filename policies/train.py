@@ -88,15 +88,29 @@ def _seeded_eval_callback(eval_env, seed: int, **kw):
     return SeededEvalCallback(eval_env, **kw)
 
 
+def worker_env(torch_threads: int | None = None, **kwargs):
+    """``gymnasium.make(ENV_ID, **kwargs)`` for a vector-env worker, which first sets its process's
+    torch threads (the training run's thread policy; the env itself leaves it alone)."""
+    import gymnasium
+
+    if torch_threads is not None:
+        import torch
+
+        torch.set_num_threads(int(torch_threads))
+    return gymnasium.make(ENV_ID, **kwargs)
+
+
 def make_envs(cfg: TrainConfig, n_envs: int, seed: int):
     """An SB3 VecEnv of ``n_envs`` monitored ``SE3Waypoints-v0`` envs (subprocesses if > 1)."""
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-    kwargs = {"generator": str(cfg.generator), "torch_threads": cfg.torch_threads, **cfg.env}
+    kwargs = {"generator": str(cfg.generator), **cfg.env}
+    if n_envs > 1:  # each worker process sets its own threads; in process, the caller's stand
+        kwargs["torch_threads"] = cfg.torch_threads
     vec_cls = SubprocVecEnv if n_envs > 1 else DummyVecEnv
     extra = {"vec_env_kwargs": {"start_method": "forkserver"}} if n_envs > 1 else {}
-    return make_vec_env(ENV_ID, n_envs=n_envs, seed=seed, env_kwargs=kwargs, vec_env_cls=vec_cls, **extra)
+    return make_vec_env(worker_env, n_envs=n_envs, seed=seed, env_kwargs=kwargs, vec_env_cls=vec_cls, **extra)
 
 
 def effective_timesteps(cfg: TrainConfig, policy: PolicyConfig) -> int:
@@ -109,11 +123,9 @@ def effective_timesteps(cfg: TrainConfig, policy: PolicyConfig) -> int:
 
 def train(cfg: TrainConfig, policy: PolicyConfig | None = None) -> Path:
     """Train; returns the path of the final model."""
-    import torch
     from stable_baselines3.common.callbacks import CheckpointCallback
 
-    torch.set_num_threads(cfg.torch_threads)
-    policy = PolicyConfig() if policy is None else policy
+    policy = PolicyConfig() if policy is None else policy  # (threads: the command sets cfg.torch_threads)
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     steps = effective_timesteps(cfg, policy)

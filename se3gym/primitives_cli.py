@@ -72,7 +72,7 @@ def sample_library(n: int, seed: int, perturb: float, dtype=None):
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from se3gym.bench.common import markdown_table, write_results
+    from se3gym.results import markdown_table, write_results
     from se3gym.fly_cli import load_generator
     from se3gym.outputs import check_dir, wrote
     from se3gym.trajectory import Boundary, pose_error

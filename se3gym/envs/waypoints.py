@@ -196,7 +196,6 @@ class SE3WaypointsEnv(gym.Env):
             EGL backend when ``MUJOCO_GL`` is not set (``quad_sim``).
         rrd_path: where the Rerun mode writes [path].
         quad: the vehicle (default ``Quadrotor.crazyflie()``); disturbance: ``quad_sim.Disturbance``.
-        torch_threads: if given, ``torch.set_num_threads`` in this process (vector-env workers).
 
     ``reset(seed, options)`` options: ``"course"`` (a ``Course`` or a course dict, see
     ``se3gym.envs.course``) and/or ``"n_waypoints"`` (K of the random course).
@@ -206,10 +205,7 @@ class SE3WaypointsEnv(gym.Env):
 
     def __init__(self, generator=None, config: WaypointsConfig | None = None, render_mode: str | None = None,
                  rrd_path: str | Path = "se3waypoints.rrd", quad: quad_sim.Quadrotor | None = None,
-                 disturbance: quad_sim.Disturbance | None = None, torch_threads: int | None = None,
-                 **overrides) -> None:
-        if torch_threads is not None:
-            torch.set_num_threads(int(torch_threads))  # per process: for vector-env workers
+                 disturbance: quad_sim.Disturbance | None = None, **overrides) -> None:
         cfg = WaypointsConfig() if config is None else config
         if not isinstance(cfg, WaypointsConfig):
             raise ValueError(f"config must be a WaypointsConfig, got {type(cfg).__name__}")

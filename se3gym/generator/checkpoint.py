@@ -45,8 +45,11 @@ def save(gen: Generator, path: str | Path, meta: dict | None = None) -> Path:
 
 
 def read(path: str | Path) -> dict:
-    """Load and validate the checkpoint dict at ``path`` (no model built)."""
-    path = Path(path)
+    """Load and validate the checkpoint dict at ``path`` (no model built); a missing path that
+    starts with ``assets/`` names the shipped checkpoint (``se3gym.paths.resolve``)."""
+    from se3gym.paths import resolve
+
+    path = resolve(path)
     if not path.exists():
         raise FileNotFoundError(f"generator checkpoint not found: {path}")
     try:

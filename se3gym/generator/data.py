@@ -28,7 +28,7 @@ import torch
 from torch import Tensor
 
 from se3gym.geometry import metrics, se3, so3
-from se3gym.solvers.report import Limits
+from se3gym.problem import Limits
 
 PHASES: tuple[str, ...] = ("RR", "RM", "MM")
 FAMILIES: tuple[str, ...] = tuple(metrics.FAMILIES)

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from se3gym.solvers.report import Limits
+from se3gym.problem import Limits
 from se3gym.trajectory import Boundary, TwistPolynomial, pose_error
 
 CONSTRAINTS = ("pose", "dyn", "bnd")

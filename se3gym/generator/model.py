@@ -31,7 +31,7 @@ from se3gym.geometry import metrics, se3
 from se3gym.generator import _feature_kernels
 from se3gym.generator.network import N_FEATURES, NetworkConfig, TrajectoryNet
 from se3gym.generator.prior import flat_free, flat_free_and_part, homogeneous, inverse_softplus
-from se3gym.solvers.report import Limits
+from se3gym.problem import Limits
 from se3gym.trajectory import T_EPS, Boundary, TwistPolynomial, _kernels, complete_coefficients, n_free
 from se3gym.trajectory.completion import _duration
 

@@ -37,7 +37,7 @@ from se3gym.generator import _feature_kernels
 from se3gym.geometry import metrics, se3
 from se3gym.geometry.metrics import check_metric
 from se3gym.generator.refine import gauss_newton
-from se3gym.solvers.report import BOUNDARY_SLACK
+from se3gym.problem import BOUNDARY_SLACK
 from se3gym.generator.prior import homogeneous, inverse_softplus
 from se3gym.trajectory import T_EPS, Boundary, TwistPolynomial, _kernels, pose_error
 from se3gym.trajectory.completion import _duration

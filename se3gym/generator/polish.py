@@ -77,7 +77,7 @@ class DynPenalty:
     their squares sum to ``w c_dyn`` (``Limits.violation``). ``w`` (b,) is a per-problem weight.
 
     Args:
-        limits: :class:`~se3gym.solvers.report.Limits`.
+        limits: :class:`~se3gym.problem.Limits`.
         s: order of the energy; n1: coefficients per twist component (degree + 1); M: points.
     """
 
@@ -234,7 +234,7 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
             the pose constraint lowers its merit by less than ``rtol`` relative, or once no step is
             accepted at the largest damping; the others go on (only the active problems are
             computed). 0: every problem runs ``iterations`` steps unless stuck.
-        limits: dynamic limits (:class:`~se3gym.solvers.report.Limits`) to respect, as the penalty
+        limits: dynamic limits (:class:`~se3gym.problem.Limits`) to respect, as the penalty
             ``dyn_weight * o_0 * c_dyn`` on ``dyn_points`` points (:class:`DynPenalty`; ``o_0`` the
             start's objective, so the weight is relative); None: no limits.
 

@@ -162,7 +162,9 @@ class RunConfig:
     def from_toml(cls, path: str | Path) -> "RunConfig":
         import tomllib
 
-        path = Path(path)
+        from se3gym.paths import resolve
+
+        path = resolve(path)  # "assets/configs/..." finds the shipped config from any folder
         if not path.exists():
             raise FileNotFoundError(f"training config not found: {path}")
         with open(path, "rb") as f:
@@ -263,8 +265,7 @@ def _dist() -> tuple[int, int]:
 
 def train(run: RunConfig, resume: bool = True, log=print) -> tuple[dict, Generator]:
     """Run (or resume) training (module docstring); returns (last metrics, the trained generator)."""
-    tc, lc = run.train, run.loss
-    torch.set_num_threads(tc.threads)
+    tc, lc = run.train, run.loss  # (thread policy is the caller's: the command sets tc.threads)
     rank, world = _dist()
     dtype = {"float32": torch.float32, "float64": torch.float64}[tc.dtype]
     out = Path(tc.out_dir)

@@ -31,6 +31,9 @@ def run(args: argparse.Namespace) -> int:
     check_dir(cfg.train.out_dir, stems=["last", "log"], force=args.force, what="run folder (train.out_dir)")
     if cfg.train.export:
         check_file(cfg.train.export, force=args.force, what="export (train.export)")
+    import torch
+
+    torch.set_num_threads(cfg.train.threads)  # the run's thread count: set here, by the command
     metrics, _ = train(cfg, resume=not args.no_resume, log=lambda m: print(m, flush=True))
     final = {k: metrics[k] for k in sorted(metrics) if k.startswith("val_")}
     if final:  # rank 0 only under torchrun

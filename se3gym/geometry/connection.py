@@ -1,6 +1,6 @@
 """Levi-Civita connection and curvature of a left-invariant metric on SE(3), and its geodesics.
 
-On left-invariant fields (constant body coordinates) with metric ``W`` (DESIGN.md):
+On left-invariant fields (constant body coordinates) with metric ``W`` (docs/design.md):
 
     nabla_x y = 1/2 ( ad(x) y - W^-1 ad(x)^T W y - W^-1 ad(y)^T W x )
     R(x, y) z = nabla_x nabla_y z - nabla_y nabla_x z - nabla_[x,y] z
@@ -160,27 +160,83 @@ def _prepare(W: Tensor, xi0: Tensor, T: Tensor | float, steps: int):
     return LeviCivita(W, check=False), g, xi, h
 
 
-def geodesic(W: Tensor, xi0: Tensor, T: Tensor | float, steps: int = 64) -> tuple[Tensor, Tensor]:
+#: Default relative accuracy of :func:`geodesic`'s end pose and twist, per dtype, when no step
+#: count is given (float32 cannot resolve much below its rounding).
+GEODESIC_RTOL = {torch.float64: 1e-9, torch.float32: 1e-5}
+_MIN_STEPS, _MAX_STEPS = 16, 1 << 16
+
+
+def geodesic(W: Tensor, xi0: Tensor, T: Tensor | float, steps: int | None = None, *,
+             rtol: float | None = None) -> tuple[Tensor, Tensor]:
     """Geodesic from the identity with initial body twist ``xi0``, integrated to time ``T``.
 
     Solves ``W xi_dot = ad(xi)^T W xi``, ``g_dot = g hat(xi)``, ``g(0) = I``, ``xi(0) = xi0`` with the
     4th-order Runge-Kutta-Munthe-Kaas method (RK4 on ``xi``, the same stages on the Lie algebra,
     ``g`` updated by the exponential: it stays in SE(3) to rounding). Global error ``O((T/steps)^4)``.
 
+    Without ``steps`` the step count is chosen for accuracy: it doubles from 16 until the
+    Richardson estimate of the end's error (the change from n/2 to n steps over 2^4 - 1) is below
+    ``rtol`` relative to ``|xi0| T`` (pose, as ``|log(g^-1 g')|``) and ``|xi0|`` (twist) for every
+    problem of the batch; the default ``rtol`` is :data:`GEODESIC_RTOL` of the dtype (1e-9 in
+    float64). Where rounding stops the estimate from falling, or at 65536 steps, it returns the
+    finest result with a ``RuntimeWarning`` naming the accuracy reached.
+
     Args:
         W: (..., 6, 6) SPD metric.
         xi0: (..., 6) initial body twist [rad/s, m/s].
         T: duration [s], > 0: a number or a (...) tensor.
-        steps: number of equal steps.
+        steps: number of equal steps (the fixed-step form); None: chosen by ``rtol``.
+        rtol: relative accuracy of the adaptive form, > 0 (only without ``steps``).
 
     Returns:
         ``(g_T, xi_T)``: (..., 4, 4) pose at ``T`` and (..., 6) body twist at ``T``; leading dims
         are the broadcast of those of ``W``, ``xi0`` and ``T``.
     """
-    conn, g, xi, h = _prepare(W, xi0, T, steps)
-    for _ in range(steps):
-        g, xi = _rkmk4_step(conn, g, xi, h)
-    return g, xi
+    if steps is not None:
+        if rtol is not None:
+            raise ValueError("give steps (fixed-step form) or rtol (adaptive form), not both")
+        conn, g, xi, h = _prepare(W, xi0, T, steps)
+        for _ in range(steps):
+            g, xi = _rkmk4_step(conn, g, xi, h)
+        return g, xi
+    if rtol is None:
+        rtol = GEODESIC_RTOL.get(xi0.dtype, 1e-9)
+    if not (isinstance(rtol, (int, float)) and not isinstance(rtol, bool) and rtol > 0):
+        raise ValueError(f"rtol must be a number > 0, got {rtol!r}")
+    return _geodesic_adaptive(W, xi0, T, float(rtol))
+
+
+def _geodesic_adaptive(W: Tensor, xi0: Tensor, T, rtol: float) -> tuple[Tensor, Tensor]:
+    import warnings
+
+    conn, g0, xi_0, h0 = _prepare(W, xi0, T, _MIN_STEPS)
+    T_b = h0 * _MIN_STEPS  # (..., 1)
+    scale_xi = xi_0.norm(dim=-1).clamp_min(torch.finfo(xi0.dtype).tiny)
+    scale_g = (scale_xi * T_b[..., 0]).clamp_min(torch.finfo(xi0.dtype).tiny)
+
+    def run(n: int) -> tuple[Tensor, Tensor]:
+        g, xi, h = g0, xi_0, T_b / n
+        for _ in range(n):
+            g, xi = _rkmk4_step(conn, g, xi, h)
+        return g, xi
+
+    n = _MIN_STEPS
+    g_a, xi_a = run(n)
+    last = float("inf")
+    while True:
+        n *= 2
+        g_b, xi_b = run(n)
+        d_g = se3.log(se3.inverse(g_b) @ g_a, check=False).norm(dim=-1) / scale_g
+        d_xi = (xi_b - xi_a).norm(dim=-1) / scale_xi
+        est = float(torch.maximum(d_g, d_xi).max()) / 15.0 if d_g.numel() else 0.0
+        if est <= rtol:
+            return g_b, xi_b
+        if n >= _MAX_STEPS or est > 0.5 * last:  # the cap, or rounding: halving the step no longer helps
+            warnings.warn(f"geodesic: estimated relative error {est:.2g} at {n} steps, above rtol={rtol:g} "
+                          f"({'the step cap' if n >= _MAX_STEPS else 'rounding of ' + str(xi0.dtype)})",
+                          RuntimeWarning, stacklevel=3)
+            return g_b, xi_b
+        last, g_a, xi_a = est, g_b, xi_b
 
 
 def geodesic_path(W: Tensor, xi0: Tensor, T: Tensor | float, steps: int = 64) -> tuple[Tensor, Tensor]:

@@ -1,6 +1,6 @@
 """Algebraic operators of so(3) and se(3): hat, vee, ad, Ad.
 
-Conventions (DESIGN.md): body twist ``xi = (omega, v)``, angular part first;
+Conventions (docs/design.md): body twist ``xi = (omega, v)``, angular part first;
 ``hat(xi) = g^-1 g_dot``; ``ad(xi) = [[hat(w), 0], [hat(v), hat(w)]]``.
 The exponential and logarithm maps live in ``so3.py`` and ``se3.py``.
 """

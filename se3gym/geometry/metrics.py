@@ -1,9 +1,9 @@
 """Left-invariant metrics on SE(3): the five families, sampling, validation, network embedding.
 
 A metric is a (..., 6, 6) SPD matrix ``W`` on body twists ``(omega, v)`` (angular first),
-``<x, y>_W = x^T W y``, blocks ``[[G, D^T], [D, B]]`` with ``G`` rotational (DESIGN.md).
+``<x, y>_W = x^T W y``, blocks ``[[G, D^T], [D, B]]`` with ``G`` rotational (docs/design.md).
 
-Families (names used in code, data and tables), exactly as DESIGN.md writes them:
+Families (names used in code, data and tables), exactly as docs/design.md writes them:
 
 - ``W0(a, b)  = diag(a I3, b I3)``                         isotropic
 - ``WH(H, m)  = diag(H, m I3)``                            centroidal, H principal moments

@@ -7,7 +7,8 @@
 
 All return ``(plan, SolveReport)``; :class:`Limits` holds the dynamic limits.
 """
-from se3gym.solvers.report import Limits, SolveReport
+from se3gym.problem import Limits
+from se3gym.solvers.report import SolveReport
 from se3gym.solvers.optimize import optimize
 from se3gym.solvers.bvp import bvp_opt
 from se3gym.solvers.pinn import bvp_nn

@@ -8,7 +8,7 @@ from torch import Tensor
 from se3gym.geometry import se3
 from se3gym.geometry.metrics import check_metric
 from se3gym.solvers import _poly
-from se3gym.solvers.report import Limits
+from se3gym.problem import Limits
 from se3gym.trajectory import T_MAX, Boundary, MAX_DEGREE
 
 

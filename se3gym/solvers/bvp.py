@@ -37,7 +37,8 @@ from torch import Tensor
 from se3gym.geometry.lie import hat, vee
 from se3gym.solvers import _common, _guess, _poly
 from se3gym.solvers._blas import blas_threads
-from se3gym.solvers.report import Limits, SolveReport, measure
+from se3gym.problem import Limits
+from se3gym.solvers.report import SolveReport, measure
 from se3gym.trajectory import Boundary, TwistPolynomial
 
 FIT_POINTS = 200  # samples of the solution the returned polynomial is fitted to

@@ -38,7 +38,8 @@ from torch import Tensor
 from se3gym.geometry import se3
 from se3gym.solvers import _common, _guess, _poly
 from se3gym.solvers._blas import blas_threads
-from se3gym.solvers.report import Limits, SolveReport, measure
+from se3gym.problem import Limits
+from se3gym.solvers.report import SolveReport, measure
 from se3gym.trajectory import T_EPS, T_MAX, Boundary, TwistPolynomial, complete_coefficients
 
 DEFAULT_ALPHA_T = 50.0  # the paper's example weight of the time term [energy units / s]

@@ -30,7 +30,8 @@ from torch import Tensor
 from se3gym.geometry import se3
 from se3gym.solvers import _common, _guess, _poly
 from se3gym.solvers._taylor_mlp import TaylorMLP
-from se3gym.solvers.report import Limits, SolveReport, measure
+from se3gym.problem import Limits
+from se3gym.solvers.report import SolveReport, measure
 from se3gym.trajectory import Boundary, TwistPolynomial, integrate
 
 W_POSE = 1.0e3   # weight of the pose penalty (the EL term is normalised to 1 at the start)

@@ -1,6 +1,6 @@
 """Structured SE(3) trajectories: twist polynomials, coefficient completion, integration, energy, EL.
 
-Contract (DESIGN.md): ``TwistPolynomial(coeffs, T)`` with ``coeffs[..., i, j]`` multiplying
+Contract (docs/design.md): ``TwistPolynomial(coeffs, T)`` with ``coeffs[..., i, j]`` multiplying
 ``t**j`` (t in s), stored in normalised time; ``Boundary(g0, gT, xi0, xiT, dxi0, dxiT)``;
 ``complete(c_free, boundary, T, s)`` (``c_free`` in normalised time); ``duration``; ``pose_error``.
 """

@@ -1,6 +1,6 @@
 """Constraint satisfaction by construction: coefficient completion, duration map, pose error.
 
-Completion (paper, "Constraint Satisfaction by Construction"; DESIGN.md "Trajectory model"), in
+Completion (paper, "Constraint Satisfaction by Construction"; docs/design.md "Trajectory model"), in
 normalised time ``tau = t / T`` with ``xi(t) = sum_j a_j tau^j``, so that
 ``xi^(k)(t) = T^-k sum_j j!/(j-k)! a_j tau^(j-k)``. Order ``s`` fixes ``xi^(k)`` for
 ``k <= s - 2`` at both ends, which determines the ``2 (s - 1)`` lowest coefficient vectors:

@@ -1,7 +1,7 @@
 """Exact covariant-derivative jets along a curve, Euler-Lagrange residuals, quadrature rules.
 
 Along a curve with body twist ``xi(t)`` the covariant derivatives ``Y_k = nabla_V^k V`` obey
-(DESIGN.md, "The mathematics")
+(docs/design.md, "The mathematics")
 
     Y_0 = xi,    Y_{k+1} = Y_k_dot + nabla_xi Y_k.
 

@@ -1,7 +1,7 @@
 """Twist polynomials ``xi(t) = sum_j c_j t^j`` on [0, T], stored in normalised time.
 
 Internally the polynomial is ``xi(t) = sum_j a_j tau^j`` with ``tau = t / T`` and ``a_j = c_j T^j``
-(DESIGN.md, "Trajectory model"): raw-time monomials reach ``|c_j T^j| ~ 1e6`` at T = 3 s and
+(docs/design.md, "Trajectory model"): raw-time monomials reach ``|c_j T^j| ~ 1e6`` at T = 3 s and
 degree 12 and lose the boundary data; normalised coefficients stay the size of the twist.
 Every ``a_j`` has the units of a twist (rad/s, m/s).
 """

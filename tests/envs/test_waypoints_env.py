@@ -187,7 +187,7 @@ def test_sb3_subproc_vec_env(ckpt):
     from stable_baselines3.common.vec_env import SubprocVecEnv
 
     venv = make_vec_env("se3gym:SE3Waypoints-v0", n_envs=2, seed=0, vec_env_cls=SubprocVecEnv,
-                        env_kwargs={"generator": str(ckpt), "n_waypoints": 2, "torch_threads": 1})
+                        env_kwargs={"generator": str(ckpt), "n_waypoints": 2})
     try:
         obs = venv.reset()
         for _ in range(2):

@@ -8,7 +8,7 @@ from _finetune_helpers import params
 from finetune.data import QuadDataConfig, _end_data, _poly_jets, _sample_curves, _states, sample_quad_problems
 from finetune.penalties import QuadLimits
 from se3gym.envs.units import PlanningUnits
-from se3gym.solvers.report import Limits
+from se3gym.problem import Limits
 
 
 def test_shapes_phases_metric_and_limits(dtype):

@@ -3,7 +3,7 @@ import torch
 
 from se3gym.generator.losses import LossConfig, Multipliers, boundary_error, loss_terms, total_loss
 from se3gym.generator.prior import flat_free
-from se3gym.solvers.report import Limits
+from se3gym.problem import Limits
 from se3gym.trajectory import Boundary, TwistPolynomial, complete
 from se3gym.geometry import metrics, se3
 
@@ -35,7 +35,7 @@ def test_terms_match_the_trajectory_functions(dtype):
 
 def test_exact_plan_has_zero_pose_term_and_known_energy():
     """W0 rest to rest, pure translation d: the prior is the quintic, J_3 = 720 b |d|^2 / T^5
-    (DESIGN.md), and it reaches the goal exactly."""
+    (docs/design.md), and it reaches the goal exactly."""
     a, b, T = 0.3, 2.0, 1.7
     W = metrics.W0(a, b, dtype=torch.float64).expand(1, 6, 6)
     d = torch.tensor([[0.4, -1.0, 0.7]], dtype=torch.float64)

@@ -211,7 +211,7 @@ def test_the_limit_penalty_is_the_violation_and_its_jacobian_is_exact():
     """DynPenalty's squared residuals sum to w * Limits.violation on its grid, and its Jacobian in
     the head output is autograd's (where a bound is exceeded and where not)."""
     from se3gym.generator.polish import DynPenalty
-    from se3gym.solvers.report import Limits
+    from se3gym.problem import Limits
 
     g = torch.Generator().manual_seed(5)
     lim, b, n1, nc = Limits(), 4, 13, 9

@@ -138,3 +138,37 @@ def test_bad_input():
         geodesic(-W, xi, 1.0)
     with pytest.raises(ValueError, match="dtype"):
         geodesic(W, xi.float(), 1.0)
+
+
+@pytest.mark.parametrize("family", ["WH", "WCB"])
+def test_default_is_accurate_to_1e9(family, gen):
+    """Without ``steps`` the end pose is accurate to ~1e-9 relative on an ordinary case (|xi0| T = 1.2,
+    where the old fixed 64 steps were off by ~1e-6 to 1e-4); ``steps=`` keeps the fixed-step form."""
+    W = metrics.sample(family, 3, generator=gen).double()
+    xi0 = torch.randn(3, 6, generator=gen, dtype=torch.float64)
+    xi0 = 0.6 * xi0 / xi0.norm(dim=-1, keepdim=True)
+    T = 2.0
+    g_ref, xi_ref = geodesic(W, xi0, T, steps=4096)
+    g, xi = geodesic(W, xi0, T)
+    assert float(pose_error(g, g_ref).max()) / 1.2 <= 1e-9
+    assert float((xi - xi_ref).norm(dim=-1).max()) / 0.6 <= 1e-9
+    g64, _ = geodesic(W, xi0, T, steps=16)  # the fixed-step form is still there (and coarser)
+    assert float(pose_error(g64, g_ref).max()) > 10 * float(pose_error(g, g_ref).max())
+    g_loose, _ = geodesic(W, xi0, T, rtol=1e-5)
+    assert 1e-12 < float(pose_error(g_loose, g_ref).max()) / 1.2 <= 1e-5
+
+
+def test_adaptive_input_and_rounding_floor():
+    W = metrics.W0(1.0, 2.0)
+    xi = torch.tensor([0.3, -0.2, 0.1, 0.5, 0.0, 0.2], dtype=torch.float64)
+    with pytest.raises(ValueError, match="not both"):
+        geodesic(W, xi, 1.0, steps=8, rtol=1e-6)
+    with pytest.raises(ValueError, match="rtol must be a number > 0"):
+        geodesic(W, xi, 1.0, rtol=0.0)
+    g0, _ = geodesic(W, torch.zeros(6, dtype=torch.float64), 1.0)  # at rest: exact at once
+    torch.testing.assert_close(g0, torch.eye(4, dtype=torch.float64), rtol=0, atol=0)
+    g32, _ = geodesic(W.float(), xi.float(), 1.0)  # float32's default (1e-5) is reached
+    g64, _ = geodesic(W, xi, 1.0)
+    assert float(pose_error(g32.double(), g64)) <= 1e-5 * float(xi.norm())
+    with pytest.warns(RuntimeWarning, match="rounding of torch.float32"):
+        geodesic(W.float(), xi.float(), 3.0, rtol=1e-12)

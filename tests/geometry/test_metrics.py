@@ -27,7 +27,7 @@ def test_constructors_match_design_blocks(gen):
     torch.testing.assert_close(metrics.W0(2.0, 3.0), torch.diag(torch.tensor([2.0] * 3 + [3.0] * 3, dtype=torch.float64)))
     torch.testing.assert_close(metrics.WH(H, m), torch.cat((torch.cat((Hd, Z), -1), torch.cat((Z, mm * eye), -1)), -2))
     torch.testing.assert_close(metrics.WB(H, B), torch.cat((torch.cat((Hd, Z), -1), torch.cat((Z, B), -1)), -2))
-    # the DESIGN.md forms are symmetric as written
+    # the docs/design.md forms are symmetric as written
     for W in (metrics.WC(H, m, Q, c), metrics.WCB(H, B, Q, c)):
         torch.testing.assert_close(W, W.transpose(-1, -2), rtol=0, atol=1e-15)
         metrics.check_metric(W)

@@ -1,5 +1,5 @@
 """The Euler-Lagrange residual is the gradient of the energy: first-variation identity, and the
-Hamiltonian identity d/dt H_s = <E_s, V>_W (DESIGN.md, "The mathematics")."""
+Hamiltonian identity d/dt H_s = <E_s, V>_W (docs/design.md, "The mathematics")."""
 import numpy as np
 import pytest
 import torch
