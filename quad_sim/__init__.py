@@ -7,6 +7,7 @@ from quad_sim._gl import choose_headless_gl as _choose_headless_gl
 
 _choose_headless_gl()  # before mujoco is first imported: offscreen rendering works headless
 
+# ruff: noqa: E402  (the imports below load mujoco, so they follow the GL choice)
 from quad_sim.controller import ControllerConfig, GeometricController, attitude_error
 from quad_sim.flatness import FlatState, attitude_from_force, flat_to_state, reference_from_twist
 from quad_sim.flight import Disturbance, SimState, Simulator, fly

@@ -29,7 +29,13 @@ def test_speed_runner_tables(tmp_path):
         assert r["latency_ms"] > 0 and r["latency_refine_ms"] > 0
     main_table, solver_table = tables((out / "speed.md").read_text())
     assert [row[0] for row in main_table[1:]] == ["1", "4", "16"] and len(main_table[0]) == 6
+    for row, r in zip(main_table[1:], res["rows"]):  # the table shows the JSON's figures
+        assert [float(x) for x in row[1:5]] == pytest.approx(
+            [r["latency_ms"], r["throughput_per_s"], r["latency_refine_ms"], r["throughput_refine_per_s"]], rel=1e-3)
+        assert [float(x) for x in row[5].split(",")] == pytest.approx([r["ratio_opt"], r["ratio_opt_refine"]], rel=1e-3)
     assert solver_table[1][0] == "Reference optimizer"
+    assert float(solver_table[1][1]) == pytest.approx(sv["s_per_problem"], rel=1e-3)
+    assert res["machine"]["cpu"] and res["machine"]["usable_cpus"] >= 1  # where it was measured
 
 
 def test_speed_runner_without_solvers_and_bad_sizes(tmp_path):

@@ -1,6 +1,7 @@
 import argparse
 import json
 
+import pytest
 
 from se3gym.bench import generator as bench
 from se3gym.generator.train import RunConfig, train
@@ -20,10 +21,19 @@ def test_bench_runs_on_a_tiny_checkpoint(tmp_path):
                          "--n-ref", "0", "--threads", "1", "--out", str(tmp_path)])
     assert bench.run(args) == 0
     res = json.loads((tmp_path / "generator.json").read_text())
-    for key in ("batch_plan_integrate_ms", "single_plan_ms", "batch_refine_extra_ms", "batch_refine_tol1e-6_extra_ms",
-                "refine_iterations_max",
-                "batch_energy_refine_extra_ms", "single_energy_refine_extra_ms"):
-        assert key in res and res[key] == res[key]  # present, not NaN
+    import math
+
+    for key in ("batch_plan_integrate_ms", "single_plan_ms", "batch_plan_integrate_torch_ms"):
+        assert math.isfinite(res[key]) and res[key] > 0, key  # a time, measured
+    for key in ("batch_refine_extra_ms", "batch_refine_tol1e-6_extra_ms", "batch_energy_refine_extra_ms",
+                "single_energy_refine_extra_ms", "single_refine_extra_ms"):
+        assert math.isfinite(res[key]), key  # a difference of two times (noise may make it < 0 on tiny work)
+    # the figures agree with each other: ratio of the differences, mean <= max, the batch given
+    torch_extra, extra6 = res["batch_refine_tol1e-6_extra_torch_ms"], res["batch_refine_tol1e-6_extra_ms"]
+    assert res["refine_tol1e-6_speedup_compiled_vs_torch"] == pytest.approx(torch_extra / extra6, rel=1e-9)
+    assert res["batch"] == 8 and isinstance(res["refine_iterations_max"], int)
+    assert 1 <= res["refine_iterations_mean"] <= res["refine_iterations_max"] <= 20  # the untrained plans need it
+    assert res["raw_pose_error_mean"] > 1e-4  # ... and start far from the goal
     assert res["refined_pose_error_max"] <= 1e-10 and res["energy_refined_pose_error_max"] <= 1e-10
     assert res["energy_energy_refined_mean"] <= res["energy_pose_refined_mean"] and res["energy_ratio_median"] <= 1
     assert isinstance(res["allocator_tuned"], bool)

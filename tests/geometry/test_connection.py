@@ -41,7 +41,7 @@ def test_koszul_formula(family, gen):
 
 def test_w0_and_wh_closed_forms(gen):
     x, y = twists(gen, 2, 32, torch.float64)
-    wx, vx, wy, vy = x[:, :3], x[:, 3:], y[:, :3], y[:, 3:]
+    wx, wy, vy = x[:, :3], y[:, :3], y[:, 3:]
     cross = torch.linalg.cross
     a, b = 0.3, 2.0
     W0 = metrics.W0(a, b)

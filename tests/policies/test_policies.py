@@ -57,9 +57,13 @@ def test_tiny_ppo_learn_save_load(env, tmp_path):
 
 def test_tiny_sac_learn_save_load(env, tmp_path):
     model = make_model("sac", env, SMALL, seed=0)
-    model.learn(total_timesteps=24)
     obs = _obs(env, 4)
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], 0.0)  # the zero residual at init
+    model.learn(total_timesteps=24)
     a, _ = model.predict(obs, deterministic=True)
+    assert model.num_timesteps == 24 and model.replay_buffer.size() == 24
+    assert model._n_updates > 0 and np.abs(a).max() > 0  # gradient steps after learning_starts moved it off zero
+    assert a.shape == (4,) + env.action_space.shape and np.all(np.abs(a) <= 1.0)
     model.save(tmp_path / "sac.zip")
     b, _ = load_model(tmp_path / "sac.zip").predict(obs, deterministic=True)
     np.testing.assert_array_equal(a, b)
