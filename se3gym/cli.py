@@ -14,6 +14,7 @@ import sys
 # name -> (module, one-line help). Only subcommands that exist are listed.
 COMMANDS: dict[str, tuple[str, str]] = {
     "fly": ("se3gym.fly_cli", "plan a waypoint course with the generator and fly it in MuJoCo (the main job)"),
+    "export": ("se3gym.export_cli", "a planned or flown course as Crazyflie piecewise polynomials (crazyswarm CSV)"),
     "primitives": ("se3gym.primitives_cli", "a motion-primitive library in one batched pass: PNG grid, .rrd, JSON"),
     "bench": ("se3gym.bench.cli", "run a benchmark: table on stdout, JSON/Markdown under docs/results/"),
     "data": ("se3gym.data_cli", "generate the boundary-value problem dataset (shards + meta.json)"),

@@ -22,7 +22,8 @@ REACH_TOLERANCE = 0.05
 MAX_WAYPOINTS = 64
 
 
-def build_parser(p: argparse.ArgumentParser) -> None:
+def add_course_args(p: argparse.ArgumentParser) -> None:
+    """The options that say which course is planned and how (shared with ``se3gym export``)."""
     from se3gym.cli import int_range
 
     p.add_argument("--course", type=Path, help="course file (.json or .toml, format in the README); "
@@ -35,9 +36,13 @@ def build_parser(p: argparse.ArgumentParser) -> None:
                         "assets/generator_quad_stage2.pt), 'stage1', 'pretrained' (assets/generator.pt) or a path")
     p.add_argument("--replan", type=float, nargs="?", const=0.3, default=None, metavar="FRACTION",
                    help="replan at this fraction of every segment towards a moved goal (default 0.3 if given)")
+    p.add_argument("--no-refine", action="store_true", help="fly the raw network plans (no exact-pose refinement)")
+
+
+def build_parser(p: argparse.ArgumentParser) -> None:
+    add_course_args(p)
     p.add_argument("--wind", type=float, nargs=3, default=None, metavar=("FX", "FY", "FZ"),
                    help="constant wind force on the vehicle [N], world frame")
-    p.add_argument("--no-refine", action="store_true", help="fly the raw network plans (no exact-pose refinement)")
     p.add_argument("--rrd", type=Path, default=Path("flight.rrd"), help="Rerun recording to write")
     p.add_argument("--no-rrd", action="store_true", help="do not write a recording")
     p.add_argument("--png", type=Path, default=None, help="also save a picture of the flight (matplotlib PNG)")
@@ -70,23 +75,16 @@ def waypoints_reached(position: np.ndarray, goals: np.ndarray, tol: float = REAC
     return len(goals)
 
 
-def run(args: argparse.Namespace) -> int:
-    import torch
-
+def plan_from_args(args: argparse.Namespace):
+    """Plan the course the :func:`add_course_args` options name: (course, CoursePlan in SI, the
+    vehicle, per plan the refined plans that stopped above tolerance, planning wall time [s])."""
     import quad_sim
-    from se3gym import outputs
     from se3gym.envs.course import check_twist_limits, load_course, random_course
     from se3gym.envs.synthesis import plan_course
     from se3gym.envs.units import PlanningUnits
 
-    # every output path and input is checked before the work
-    if not args.no_rrd:
-        outputs.check_file(args.rrd, force=args.force, what="recording (--rrd)")
-    if args.png:
-        outputs.check_file(args.png, force=args.force, what="picture (--png)")
     if args.replan is not None and not 0.0 < args.replan < 1.0:
         raise ValueError(f"--replan must be a fraction in (0, 1), got {args.replan}")
-    torch.set_num_threads(1)
     course = load_course(args.course) if args.course else random_course(args.waypoints, seed=args.seed)
     gen = load_generator(args.checkpoint)
     gen.eval()
@@ -95,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
     check_twist_limits(course, gen.cfg.limits, units)
     W = units.metric(quad.params.mass, quad.params.inertia)
     refine = not args.no_refine
-    not_converged = []  # per plan: refined plans that stopped above the pose tolerance
+    not_converged: list[int] = []  # per plan: refined plans that stopped above the pose tolerance
 
     def planner(bd, W_):
         poly, info = gen.plan(bd, W_, refine=refine, return_info=True, warn=False)
@@ -113,7 +111,23 @@ def run(args: argparse.Namespace) -> int:
         print(f"compiled the planning kernels in {compile_s:.0f} s")
     t0 = time.perf_counter()
     plan = plan_course(course, planner, W, units, replan_fraction=args.replan, seed=args.seed)
-    plan_s = time.perf_counter() - t0
+    return course, plan, quad, not_converged, time.perf_counter() - t0
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    import quad_sim
+    from se3gym import outputs
+
+    # every output path and input is checked before the work
+    if not args.no_rrd:
+        outputs.check_file(args.rrd, force=args.force, what="recording (--rrd)")
+    if args.png:
+        outputs.check_file(args.png, force=args.force, what="picture (--png)")
+    torch.set_num_threads(1)
+    course, plan, quad, not_converged, plan_s = plan_from_args(args)
+    refine = not args.no_refine
     ref = plan.reference(dt=0.01)
     disturbance = quad_sim.Disturbance(wind_force=tuple(args.wind)) if args.wind else None
     t1 = time.perf_counter()

@@ -1,5 +1,9 @@
 """Generator checkpoints: one file format for training snapshots and the shipped model.
 
+The format only (read, validate, write, load weights into a built model); building a
+:class:`~se3gym.generator.Generator` from a file is ``Generator.load`` / ``Generator.from_checkpoint``
+(this module imports no model, so the model imports it one way).
+
 A checkpoint is ``torch.save`` of a plain dict (loads with ``torch.load(..., weights_only=True)``)::
 
     format      "se3gym-generator"
@@ -21,7 +25,10 @@ from pathlib import Path
 
 import torch
 
-from se3gym.generator.model import Generator, GeneratorConfig
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # the format module sits below the model: it builds nothing itself
+    from se3gym.generator.model import Generator
 
 FORMAT = "se3gym-generator"
 FORMAT_VERSION = 1
@@ -32,14 +39,14 @@ def atomic_save(obj: object, path: str | Path) -> Path:
     return atomic_write(path, lambda f: torch.save(obj, f))
 
 
-def payload(gen: Generator, meta: dict | None = None) -> dict:
+def payload(gen: "Generator", meta: dict | None = None) -> dict:
     """The checkpoint dict of ``gen`` (float32 weights, on the CPU)."""
     sd = {k: v.detach().to("cpu", torch.float32).clone() for k, v in gen.state_dict().items()}
     return {"format": FORMAT, "version": FORMAT_VERSION, "generator": gen.cfg.to_dict(),
             "state_dict": sd, "meta": dict(meta or {})}
 
 
-def save(gen: Generator, path: str | Path, meta: dict | None = None) -> Path:
+def save(gen: "Generator", path: str | Path, meta: dict | None = None) -> Path:
     """Write the model-only checkpoint of ``gen`` to ``path`` (atomic)."""
     return atomic_save(payload(gen, meta), path)
 
@@ -71,13 +78,9 @@ def read(path: str | Path) -> dict:
     return obj
 
 
-def build(obj: dict, path: str | Path = "<checkpoint>") -> Generator:
-    """A :class:`Generator` from a validated checkpoint dict, weights loaded and checked."""
-    try:
-        cfg = GeneratorConfig.from_dict(obj["generator"])
-    except (TypeError, ValueError, KeyError) as exc:
-        raise ValueError(f"generator checkpoint {path} has a config this code cannot build: {exc}") from exc
-    gen = Generator(cfg)
+def load_weights(gen: "Generator", obj: dict, path: str | Path = "<checkpoint>") -> "Generator":
+    """Load a validated checkpoint dict's weights into ``gen`` (built from its config), checking the
+    keys and shapes against the code; returns ``gen`` in eval mode with ``gen.meta`` set."""
     want = gen.state_dict()
     have = obj["state_dict"]
     missing = sorted(set(want) - set(have))
@@ -92,12 +95,5 @@ def build(obj: dict, path: str | Path = "<checkpoint>") -> Generator:
         raise ValueError(f"generator checkpoint {path} has wrong shapes: " + "; ".join(bad[:8]))
     gen.load_state_dict({k: v.to(want[k].dtype) for k, v in have.items()})
     gen.eval()
-    return gen
-
-
-def load(path: str | Path) -> Generator:
-    """Load a generator checkpoint (model-only or training snapshot) from ``path``."""
-    obj = read(path)
-    gen = build(obj, path)
     gen.meta = dict(obj.get("meta", {}))
     return gen

@@ -26,13 +26,12 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from se3gym._checks import broadcast_shapes
-from se3gym.geometry import metrics, se3
-from se3gym.generator import _feature_kernels
+from se3gym.generator import checkpoint
+from se3gym.generator.features import distribution_flags, features  # noqa: F401  (features: also this module's API)
 from se3gym.generator.network import N_FEATURES, NetworkConfig, TrajectoryNet
 from se3gym.generator.prior import flat_free, flat_free_and_part, homogeneous, inverse_softplus
 from se3gym.problem import Limits
-from se3gym.trajectory import T_EPS, Boundary, TwistPolynomial, _kernels, complete_coefficients, n_free
+from se3gym.trajectory import T_EPS, Boundary, TwistPolynomial, complete_coefficients, n_free
 from se3gym.trajectory.completion import _duration
 
 VARIANTS = ("hard", "start", "soft")
@@ -124,26 +123,6 @@ class GeneratorConfig:
         if unknown:
             raise ValueError(f"unknown generator config keys {sorted(unknown)}")
         return cls.make(network=net, limits=d.pop("limits", None), **d)
-
-
-def features(boundary: Boundary, W: Tensor, delta: float = 1e-6, g_rel: Tensor | None = None,
-             embedding: Tensor | None = None) -> Tensor:
-    """Network inputs ``(..., N_FEATURES)`` of problems ``boundary`` under metrics ``W``.
-
-    Layout (see ``network.TOKENS``): ``R[:, :2]`` row-major (6) and translation (3) of the relative
-    pose; ``log(g)`` (6); ``xi0, xiT, dxi0, dxiT`` (24); ``metrics.embed(W, delta)`` (21).
-    ``g_rel``: the relative pose ``boundary.relative()`` if the caller has it; ``embedding``:
-    ``metrics.embed(W, delta)`` if the caller has it.
-    """
-    g = boundary.relative() if g_rel is None else g_rel
-    batch = broadcast_shapes(boundary.shape, W.shape[:-2])
-    g = g.expand(batch + (4, 4))
-    log_g = _kernels.log_poses(g)  # the compiled log where it serves (~20x faster for a few poses)
-    parts = [g[..., :3, :2].reshape(batch + (6,)), g[..., :3, 3], se3.log(g, check=False) if log_g is None else log_g]
-    parts += [x.expand(batch + (6,)) for x in (boundary.xi0, boundary.xiT, boundary.dxi0, boundary.dxiT)]
-    z = _feature_kernels.embed(W, delta) if embedding is None else embedding  # compiled where it serves
-    parts.append((metrics.embed(W, delta) if z is None else z).expand(batch + (21,)))
-    return torch.cat(parts, -1)
 
 
 class Generator(nn.Module):
@@ -251,23 +230,28 @@ class Generator(nn.Module):
         return propose(self, boundary, W, refine=refine, **kw)
 
     def distribution_flags(self, boundary: Boundary, W: Tensor) -> dict[str, Tensor]:
-        """Masks of problems outside the training distribution (``plan.distribution_flags``)."""
-        from se3gym.generator.plan import distribution_flags
-
+        """Masks of problems outside the training distribution (``features.distribution_flags``)."""
         return distribution_flags(self, boundary, W)
 
     def save(self, path, meta: dict | None = None):
         """Write a model-only checkpoint (``se3gym.generator.checkpoint``)."""
-        from se3gym.generator import checkpoint
-
         return checkpoint.save(self, path, meta)
 
     @classmethod
     def load(cls, path) -> "Generator":
-        """Load a checkpoint; ``ValueError``/``FileNotFoundError`` naming what is wrong."""
-        from se3gym.generator import checkpoint
+        """Load a checkpoint (model-only or training snapshot); ``ValueError``/``FileNotFoundError``
+        naming what is wrong."""
+        return cls.from_checkpoint(checkpoint.read(path), path)
 
-        return checkpoint.load(path)
+    @classmethod
+    def from_checkpoint(cls, obj: dict, path="<checkpoint>") -> "Generator":
+        """A generator from a validated checkpoint dict (``checkpoint.read``), weights loaded and
+        checked against the code, in eval mode, ``meta`` set."""
+        try:
+            cfg = GeneratorConfig.from_dict(obj["generator"])
+        except (TypeError, ValueError, KeyError) as exc:
+            raise ValueError(f"generator checkpoint {path} has a config this code cannot build: {exc}") from exc
+        return checkpoint.load_weights(cls(cfg), obj, path)
 
     @classmethod
     def pretrained(cls) -> "Generator":

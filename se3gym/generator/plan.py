@@ -34,6 +34,7 @@ from torch import Tensor
 
 from se3gym._checks import broadcast_shapes
 from se3gym.generator import _feature_kernels
+from se3gym.generator.features import _flag_tables, distribution_flags, features  # noqa: F401  (re-exported)
 from se3gym.geometry import metrics, se3
 from se3gym.geometry.metrics import check_metric
 from se3gym.generator.refine import gauss_newton
@@ -46,8 +47,6 @@ POLISH_ITERATIONS = 60  # most constrained Gauss-Newton steps of refine="energy"
 POLISH_RTOL = 1e-4  # a problem's polish stops when a Gauss-Newton step gains less (relative merit)
 DEFAULT_ALPHA_T = 50.0  # time weight of refine="optimal" (the reference optimizer's default)
 
-# feature slices of `model.features` checked by `distribution_flags`
-_GROUPS = {"relative_pose": slice(0, 15), "boundary_twists": slice(15, 39), "metric": slice(39, 60)}
 
 
 class OutOfDistributionWarning(UserWarning):
@@ -94,65 +93,6 @@ class PlanInfo:
     def max_iterations(self) -> int:
         """Iterations of the slowest problem."""
         return int(self.iterations.max()) if self.iterations.numel() else 0
-
-
-def distribution_flags(gen, boundary: Boundary, W: Tensor, feats: Tensor | None = None,
-                       cond: Tensor | None = None) -> dict[str, Tensor]:
-    """Per-problem masks of inputs outside the training distribution.
-
-    - ``relative_pose``, ``boundary_twists``, ``metric``: a feature of that group lies more than
-      ``cfg.feature_margin`` of its training range outside the range (``gen.feat_lo/hi``);
-    - ``boundary_rates``: boundary twist data beyond the dynamic limits (the sampler stays inside);
-    - ``metric_condition``: condition number of W above ``cfg.max_condition``.
-
-    ``feats`` may pass precomputed ``model.features(boundary, W)``, ``cond`` precomputed
-    ``metrics.condition_number(W)``.
-
-    Returns:
-        dict of (...) bool tensors (batch = broadcast of boundary and W).
-    """
-    from se3gym.generator.model import features
-
-    cfg = gen.cfg
-    f = features(boundary, W, cfg.embed_delta) if feats is None else feats
-    lo, hi, groups_of, bounds = _flag_tables(gen, f.dtype, f.device)
-    outside = (f < lo) | (f > hi)
-    # a group is flagged where any of its features is outside: one product with the group indicator
-    groups = (outside.to(f.dtype) @ groups_of) > 0
-    flags = dict(zip(_GROUPS, groups.unbind(-1)))
-    batch = f.shape[:-1]
-    n_orders = min(max(cfg.s - 1, 0), 2)  # twists (s >= 2), their derivatives (s = 3)
-    if n_orders:  # all boundary vectors of the orders used at once: (..., 2 n, 2) |omega|, |v| over their bounds
-        vecs = (boundary.xi0, boundary.xiT, boundary.dxi0, boundary.dxiT)[: 2 * n_orders]
-        X = torch.stack(torch.broadcast_tensors(*vecs), -2).unflatten(-1, (2, 3)).norm(dim=-1)
-        rates = (X / bounds[: 2 * n_orders] > 1.0 + BOUNDARY_SLACK).flatten(-2).any(-1).expand(batch)
-    else:
-        rates = torch.zeros(batch, dtype=torch.bool, device=f.device)
-    flags["boundary_rates"] = rates
-    if cond is None:
-        cond = _feature_kernels.condition_number(W)
-    flags["metric_condition"] = ((metrics.condition_number(W) if cond is None else cond) > cfg.max_condition).expand(batch)
-    return flags
-
-
-def _flag_tables(gen, dtype: torch.dtype, device) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """``(lo, hi, groups, bounds)`` of :func:`distribution_flags`, cached on the generator (rebuilt
-    when its input statistics change): the feature range widened by ``cfg.feature_margin`` of its
-    span (an infinite span widens nothing), the (N_FEATURES, n_groups) 0/1 group indicator, and
-    the (4, 2) (angular, linear) bounds of ``xi0, xiT, dxi0, dxiT``."""
-    cfg = gen.cfg
-    key = (gen.feat_lo._version, gen.feat_hi._version, gen.feat_lo.data_ptr(), gen.feat_hi.data_ptr(), dtype, device)
-    hit = getattr(gen, "_flag_cache", None)
-    if hit is None or hit[0] != key or hit[2] is not cfg:
-        lo, hi = gen.feat_lo.to(dtype=dtype, device=device), gen.feat_hi.to(dtype=dtype, device=device)
-        span = torch.where(torch.isfinite(hi - lo), hi - lo, torch.zeros_like(lo))
-        groups = torch.zeros(len(lo), len(_GROUPS), dtype=dtype, device=device)
-        for j, sl in enumerate(_GROUPS.values()):
-            groups[sl, j] = 1.0
-        bounds = torch.tensor([cfg.limits.bounds(k) for k in (0, 0, 1, 1)], dtype=dtype, device=device)
-        hit = (key, (lo - cfg.feature_margin * span, hi + cfg.feature_margin * span, groups, bounds), cfg)
-        gen._flag_cache = hit
-    return hit[1]
 
 
 def _check(boundary: Boundary, W: Tensor, delta: float | None = None) -> tuple[torch.Size, tuple | None]:
@@ -439,8 +379,6 @@ def _propose(gen, boundary: Boundary, W: Tensor, refine, tol: float, max_iter: i
              alpha_t: float = DEFAULT_ALPHA_T) -> Proposal:
     """:func:`propose`; with ``measure=False`` and no refinement the raw pose error is not
     integrated and ``info`` is None (what :func:`plan` without ``return_info`` needs)."""
-    from se3gym.generator.model import features
-
     t0 = time.perf_counter()
     mode = _refine_mode(refine)
     n_polish = POLISH_ITERATIONS if polish_iterations is None else polish_iterations

@@ -276,7 +276,7 @@ def train(run: RunConfig, resume: bool = True, log=print) -> tuple[dict, Generat
     start_lambda = None
     if tc.init:
         start = ckpt.read(tc.init)
-        init_gen = ckpt.build(start, tc.init)
+        init_gen = Generator.from_checkpoint(start, tc.init)
         if init_gen.cfg != run.generator:
             raise ValueError(f"train.init {tc.init} was made with another [generator] config: "
                              f"{_config_diff(init_gen.cfg.to_dict(), run.generator.to_dict())}")

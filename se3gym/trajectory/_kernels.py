@@ -28,7 +28,9 @@ import threading
 
 import numpy as np
 
-from se3gym.geometry import _series
+import torch
+
+from se3gym.geometry import _series, so3
 
 try:  # numba is a dependency; without it (or with SE3GYM_KERNELS=torch) the torch paths run
     import numba
@@ -155,7 +157,7 @@ _COSC4_S, _COSC4_C = _coeffs("cosc4")
 _Q3_S, _Q3_C = _coeffs("q3")
 _JINV_S, _JINV_C = _coeffs("jinv")
 _LOGS_S, _LOGS_C = _coeffs("log_scale")
-_LOG_PI = -0.7  # so3.LOG_PI_SWITCH[float64]: below this cos(theta) the axis comes from R + R^T
+_LOG_PI = float(so3.LOG_PI_SWITCH[torch.float64])  # below this cos(theta) the axis comes from R + R^T
 _TINY = float(np.finfo(np.float64).tiny)
 
 
