@@ -37,7 +37,8 @@ import torch
 from torch import Tensor
 
 from se3gym.generator.refine import jacobian_grid, pose_jacobian
-from se3gym.geometry.connection import LeviCivita
+from se3gym.geometry import se3
+from se3gym.geometry.connection import LeviCivita, metric_inverse
 from se3gym.trajectory import T_EPS, T_MAX, TwistPolynomial
 from se3gym.trajectory.jets import gauss_legendre
 
@@ -250,8 +251,8 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     sw = weights.sqrt()
     L = torch.linalg.cholesky(W)
     gamma = christoffel(W)
-    Winv = torch.linalg.inv(W)
-    g_inv = torch.linalg.inv(g_target)
+    Winv = metric_inverse(W)
+    g_inv = se3.inverse(g_target)
     grid = jacobian_grid(M, n_steps)
     lo, hi = math.log(T_bounds[0]), math.log(T_bounds[1])
     h_t = 1e-5  # central-difference step in log T

@@ -36,6 +36,7 @@ from torch import Tensor
 from torch.func import jacrev
 
 from se3gym.geometry import se3
+from se3gym.geometry.connection import metric_inverse
 from se3gym.trajectory import _kernels, integrate
 from se3gym.geometry.lie import _skew
 from se3gym.trajectory import TwistPolynomial
@@ -186,7 +187,7 @@ def gauss_newton(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor,
     if jacobian == "linearized" and _kernels.serves(c0):
         return _compiled(a0, M, c0, T, g_target, W, n_steps, tol, max_iter, mu0)
     g_inv = se3.inverse(se3.exp(se3.log(g_target, check=False)))
-    Winv = torch.linalg.inv(W)
+    Winv = metric_inverse(W)
     every = jacobian_stride(n_steps) if jacobian == "linearized" else 1
     grid = jacobian_grid(M, n_steps // every)
 
