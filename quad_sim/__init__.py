@@ -13,9 +13,12 @@ from quad_sim.flatness import FlatState, attitude_from_force, flat_to_state, ref
 from quad_sim.flight import Disturbance, SimState, Simulator, fly
 from quad_sim.log import FlightLog
 from quad_sim.model import QuadParams, Quadrotor
+from quad_sim.physics import Aero, Gusts, Randomization, Turbulence, Wind
+from quad_sim.presets import PRESETS, controller_config, preset
 from quad_sim.reference import FlatReference
 
 __all__ = [
+    "Aero", "Gusts", "PRESETS", "Randomization", "Turbulence", "Wind", "controller_config", "preset",
     "ControllerConfig", "Disturbance", "FlatReference", "FlatState", "FlightLog", "GeometricController",
     "QuadParams", "Quadrotor", "SimState", "Simulator", "attitude_error", "attitude_from_force", "flat_to_state", "fly",
     "reference_from_twist",

@@ -59,6 +59,13 @@ class ControllerConfig:
             (k_x e_x + k_v e_v)/m, so that a large error (a set-point step) asks for a bounded tilt;
             the reference's own acceleration is never cut.
         max_tilt: largest angle [rad] between the desired thrust axis and world z.
+        k_i: integral gain on the position error [N/(m s)]; 0 (default) turns it off. It takes out
+            steady offsets (a mass or thrust-coefficient error, a steady wind) that the PD loop
+            leaves at ``m g error / k_x``.
+        integral_limit: bound on each axis of the integrated error [m s] (anti-windup).
+        drag_compensation: the aerodynamics the controller assumes (``quad_sim.physics.Aero``), or
+            None: it then adds the rotor and frame drag expected at the reference velocity in
+            still air (rotors at hover speed) to its desired force (feed-forward).
     """
 
     k_x: float | tuple[float, float, float] = 2.5
@@ -68,9 +75,12 @@ class ControllerConfig:
     motor_tau_eff: float | None = 0.01
     max_feedback_accel: float = 6.0
     max_tilt: float = 1.2
+    k_i: float | tuple[float, float, float] = 0.0
+    integral_limit: float = 0.05
+    drag_compensation: object | None = None
 
     def __post_init__(self) -> None:
-        for name in ("k_x", "k_v", "k_R", "k_omega"):
+        for name in ("k_x", "k_v", "k_R", "k_omega", "k_i"):
             object.__setattr__(self, name, _vec3(getattr(self, name), name))
         if self.motor_tau_eff is not None and not (math.isfinite(self.motor_tau_eff) and self.motor_tau_eff > 0):
             raise ValueError(f"ControllerConfig.motor_tau_eff must be > 0 or None, got {self.motor_tau_eff}")
@@ -78,6 +88,13 @@ class ControllerConfig:
             raise ValueError(f"ControllerConfig.max_feedback_accel must be > 0, got {self.max_feedback_accel}")
         if not 0 < self.max_tilt < math.pi / 2:
             raise ValueError(f"ControllerConfig.max_tilt must lie in (0, π/2) rad, got {self.max_tilt}")
+        if not (math.isfinite(self.integral_limit) and self.integral_limit > 0):
+            raise ValueError(f"ControllerConfig.integral_limit must be > 0 [m s], got {self.integral_limit}")
+        from quad_sim.physics import Aero
+
+        if self.drag_compensation is not None and not isinstance(self.drag_compensation, Aero):
+            raise ValueError("ControllerConfig.drag_compensation must be a quad_sim.physics.Aero or None, "
+                             f"got {type(self.drag_compensation).__name__}")
 
 
 def attitude_error(R: np.ndarray, R_d: np.ndarray) -> np.ndarray:
@@ -113,6 +130,15 @@ class GeometricController:
         self._lead = None if c.motor_tau_eff is None else params.tau_motor / c.motor_tau_eff
         self._inv_kf = 1.0 / params.k_f
         self._w_min, self._w_max = params.omega_min, params.omega_max
+        self.k_i = np.array(c.k_i)
+        self._integral_on = bool(np.any(self.k_i > 0))
+        self._w_hover = np.full(4, params.hover_omega)
+        self._rotor_xy = np.asarray(params.rotor_xy, dtype=float)
+        self.reset()
+
+    def reset(self) -> None:
+        """Clear the controller's state (the integrated position error)."""
+        self.integral = np.zeros(3)
 
     # --- allocation ----------------------------------------------------------------------------
     def allocate(self, f: float, M: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -155,8 +181,8 @@ class GeometricController:
         return np.minimum(np.maximum(w_des, self._w_min), self._w_max)
 
     # --- one step ------------------------------------------------------------------------------
-    def control(self, x, v, R, omega, x_d, v_d, a_d, yaw_d: float, omega_d, omega_dot_d):
-        """One control step.
+    def control(self, x, v, R, omega, x_d, v_d, a_d, yaw_d: float, omega_d, omega_dot_d, dt: float = 0.0):
+        """One control step (``dt`` [s]: the control period, for the integral action).
 
         Args:
             x, v: (3,) measured world position [m] and velocity [m/s].
@@ -169,12 +195,23 @@ class GeometricController:
             (thrusts (4,) [N], saturated, f [N], M (3,) [N m], R_d (3, 3), e_R (3,), e_omega (3,)),
             f and M being the wrench actually allocated.
         """
-        fb = self.k_x * (x - x_d) + self.k_v * (v - v_d)
+        e_x = x - x_d
+        fb = self.k_x * e_x + self.k_v * (v - v_d)
+        if self._integral_on:
+            lim = self.config.integral_limit
+            self.integral = np.clip(self.integral + dt * e_x, -lim, lim)
+            fb = fb + self.k_i * self.integral
         n_fb = math.sqrt(fb @ fb)
         if n_fb > self._fb_max:  # bounded feedback: a large error asks for a bounded acceleration
             fb *= self._fb_max / n_fb
         F = self.m * a_d - fb
         F[2] += self.m * self.g
+        aero = self.config.drag_compensation
+        if aero is not None:  # expected drag at the reference velocity, still air: push against it
+            from quad_sim.physics import aero_wrench
+
+            F_b, _ = aero_wrench(aero, R, v_d, np.zeros(3), np.zeros(3), self._w_hover, self._rotor_xy)
+            F -= R @ F_b
         if F[2] < self._fz_min:  # keep the thrust axis pointing up (no inverted flight)
             F[2] = self._fz_min
         fh, lim = math.hypot(F[0], F[1]), self._tan_tilt * F[2]

@@ -25,6 +25,7 @@ from quad_sim.controller import GeometricController
 from quad_sim.flatness import flat_to_state
 from quad_sim.log import FlightLog
 from quad_sim.model import Quadrotor
+from quad_sim.physics import NOMINAL_DRAW, Aero, Randomization, Wind, WindProcess, aero_wrench
 from quad_sim.reference import FlatReference
 from quad_sim.so3np import exp as so3_exp
 
@@ -57,6 +58,13 @@ class Disturbance:
         position_noise, velocity_noise: std of white measurement noise per axis [m], [m/s].
         attitude_noise: std per axis [rad] of a body-frame rotation error, R_meas = R exp(hat(n)).
         rate_noise: std per axis of body-rate noise [rad/s].
+        aero: rotor drag, translational lift and frame drag (``quad_sim.physics.Aero``), or None.
+        wind: the air's velocity (``quad_sim.physics.Wind``: mean, Dryden turbulence, gusts), felt
+            through ``aero``; None: still air. (``wind_force`` stays a plain external force.)
+        latency_steps: the controller sees the measurements of this many control periods ago.
+        motor_noise: std of white noise on the rotor speeds [rad/s] (thrust k_f (w + n)^2).
+        randomize: per-reset draws of mass, inertia, thrust/moment coefficients, motor time
+            constant, drag and mean wind (``quad_sim.physics.Randomization``), or None.
         seed: seed of the noise generator (same seed, same noise, same flight), an int >= 0; an
             environment passes its own generator to ``Simulator.reset`` instead.
     """
@@ -70,6 +78,11 @@ class Disturbance:
     attitude_noise: float = 0.0
     rate_noise: float = 0.0
     seed: int = 0
+    aero: Aero | None = None
+    wind: Wind | None = None
+    latency_steps: int = 0
+    motor_noise: float = 0.0
+    randomize: Randomization | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "wind_force", _tuple3(self.wind_force, "wind_force"))
@@ -83,6 +96,16 @@ class Disturbance:
                 raise ValueError(f"Disturbance.{name} must be a finite std >= 0, got {v}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
             raise ValueError(f"Disturbance.seed must be an int >= 0, got {self.seed!r}")
+        for name, cls in (("aero", Aero), ("wind", Wind), ("randomize", Randomization)):
+            v = getattr(self, name)
+            if v is not None and not isinstance(v, cls):
+                raise ValueError(f"Disturbance.{name} must be a quad_sim.physics.{cls.__name__} or None, "
+                                 f"got {type(v).__name__}")
+        if (isinstance(self.latency_steps, bool) or not isinstance(self.latency_steps, (int, np.integer))
+                or not 0 <= self.latency_steps <= 100):
+            raise ValueError(f"Disturbance.latency_steps must be an int in 0..100, got {self.latency_steps!r}")
+        if not (math.isfinite(self.motor_noise) and self.motor_noise >= 0):
+            raise ValueError(f"Disturbance.motor_noise must be a finite std >= 0 [rad/s], got {self.motor_noise}")
 
     @property
     def has_mismatch(self) -> bool:
@@ -140,10 +163,14 @@ class Simulator:
             raise ValueError("divergence_bound must be > 0 and floor_margin >= 0")
         dist = self.disturbance
         sim = quad
-        if dist.has_mismatch:
+        if dist.has_mismatch or dist.randomize is not None:  # a private model: its parameters change
             p = quad.params
             sim = quad.with_params(mass=p.mass * dist.mass_scale, inertia=np.multiply(p.inertia, dist.inertia_scale))
         self.sim = sim
+        self._nominal = (float(sim.model.body_mass[sim.body_id]), np.array(sim.model.body_inertia[sim.body_id]),
+                         np.array(sim.model.actuator_gear[sim.actuator_ids, 5]))
+        self.draw = dict(NOMINAL_DRAW)  # this episode's randomisation (nominal until a reset draws one)
+        self._wind = None
         h = sim.timestep
         self.n_sub = int(round(dt_control / h))
         if self.n_sub < 1 or abs(self.n_sub * h - dt_control) > 1e-9:
@@ -159,7 +186,28 @@ class Simulator:
     # --- state ---------------------------------------------------------------------------------
     def _hover_speeds(self) -> np.ndarray:
         sp = self.sim.params
-        return np.full(4, math.sqrt(sp.mass * sp.gravity / (4 * sp.k_f)))
+        m = float(self.sim.model.body_mass[self.sim.body_id])
+        return np.full(4, math.sqrt(m * sp.gravity / (4 * sp.k_f * self.draw["thrust"])))
+
+    def _apply_draw(self, rng: np.random.Generator) -> None:
+        """Draw this episode's parameters (``Disturbance.randomize``) into the private model."""
+        dist = self.disturbance
+        self.draw = dist.randomize.draw(rng) if dist.randomize is not None else dict(NOMINAL_DRAW)
+        if dist.randomize is not None:
+            m0, J0, gear0 = self._nominal
+            model, b = self.sim.model, self.sim.body_id
+            model.body_mass[b] = m0 * self.draw["mass"]
+            model.body_inertia[b] = J0 * self.draw["inertia"]
+            model.actuator_gear[self.sim.actuator_ids, 5] = gear0 * self.draw["moment"] / self.draw["thrust"]
+            mujoco.mj_setConst(model, self.data)  # derived masses and inertias follow
+        wind = dist.wind
+        extra = self.draw["wind"]
+        if wind is None and not np.any(extra):
+            self._wind = None
+        else:
+            wind = Wind() if wind is None else wind
+            self._wind = WindProcess(wind, self.dt_control, rng, mean=np.asarray(wind.mean) + extra)
+        self._aero = None if dist.aero is None else dist.aero.scaled(self.draw["drag"], self.draw["drag"])
 
     def reset(self, position, R, v_world, omega_body, rotor_speeds=None, t: float = 0.0, *,
               rng: np.random.Generator | None = None) -> SimState:
@@ -192,6 +240,8 @@ class Simulator:
         if not math.isfinite(t):
             raise ValueError(f"t must be finite, got {t}")
         sp = self.sim.params
+        self._rng = np.random.default_rng(self.disturbance.seed) if rng is None else rng
+        self._apply_draw(self._rng)  # parameters first: the hover speeds depend on them
         w = vals.get("rotor_speeds", self._hover_speeds())
         self._w = np.clip(w, sp.omega_min, sp.omega_max)
         mujoco.mj_resetData(self.model, self.data)  # also clears MuJoCo's warning counters
@@ -199,7 +249,9 @@ class Simulator:
         self.sim.set_state(d, vals["position"], R, vals["v_world"], vals["omega_body"])
         d.xfrc_applied[self.sim.body_id, :3] = self.disturbance.wind_force
         d.xfrc_applied[self.sim.body_id, 3:] = self.disturbance.wind_torque
-        self._rng = np.random.default_rng(self.disturbance.seed) if rng is None else rng
+        self._history = []  # measurements of past control periods (Disturbance.latency_steps)
+        self.controller.reset()
+        self._wind_last = None
         self._airborne = d.ncon == 0  # started on the ground: airborne once TAKEOFF_HEIGHT above the start
         self._z_takeoff = float(vals["position"][2]) + TAKEOFF_HEIGHT
         self.time, self.crash_reason, self._ready = float(t), None, True
@@ -275,6 +327,17 @@ class Simulator:
             raise ValueError(f"reference is singular for the quadrotor at t = {ref.t[bad][0]:.4g} s "
                              "(free fall, x_ddot = -g e3, or thrust axis along the heading)")
         n_x, n_v, E_R, n_w = self._noise(K)
+        dist = self.disturbance
+        motor_n = self._rng.standard_normal((K, 4)) * dist.motor_noise if dist.motor_noise > 0 else None
+        wind = None
+        if self._wind is not None:  # a flight starts where the last ended: its first sample is that one's last
+            last = self._wind_last
+            wind = self._wind.sample(K) if last is None else np.vstack([last[None], self._wind.sample(K - 1)])
+            self._wind_last = wind[-1]
+        aero, delay, history = self._aero, dist.latency_steps, self._history
+        wind_log = np.zeros((K, 3)) if wind is not None else None
+        aero_log = np.zeros((K, 3)) if aero is not None else None
+        f_ext, tau_ext = np.asarray(dist.wind_force), np.asarray(dist.wind_torque)
         sim, data, model, sp = self.sim, self.data, self.model, self.sim.params
         L = {name: np.zeros((K,) + shape) for name, shape in (
             ("position", (3,)), ("velocity", (3,)), ("quat_wxyz", (4,)), ("rotation", (3, 3)), ("body_rates", (3,)),
@@ -286,8 +349,9 @@ class Simulator:
         vel_v, rate_v = data.qvel[b : b + 3], data.qvel[b + 3 : b + 6]
         act = sim.actuator_ids
         act_slice = slice(int(act[0]), int(act[0]) + 4) if np.all(np.diff(act) == 1) else act
-        alpha = math.exp(-sim.timestep / sp.tau_motor)
-        k_f, n_sub, w = sp.k_f, self.n_sub, self._w
+        alpha = math.exp(-sim.timestep / (sp.tau_motor * self.draw["motor_tau"]))
+        k_f, n_sub, w = sp.k_f * self.draw["thrust"], self.n_sub, self._w
+        rotor_xy, body = np.asarray(sp.rotor_xy), sim.body_id
         R9 = np.zeros(9)
         x_r, v_r, a_r, yaw_r, w_r, wd_r = ref.x, ref.x_dot, ref.x_ddot, ref.yaw.tolist(), ff.omega, ff.omega_dot
         airborne, z_takeoff = self._airborne, self._z_takeoff
@@ -312,9 +376,22 @@ class Simulator:
             v_m = vel_v if n_v is None else vel_v + n_v[k]
             R_m = R if E_R is None else R @ E_R[k]
             w_m = rate_v if n_w is None else rate_v + n_w[k]
+            if delay:  # the controller acts on the measurement of `delay` control periods ago
+                history.append((np.array(x_m), np.array(v_m), np.array(R_m), np.array(w_m)))
+                if len(history) > delay + 1:
+                    del history[0]
+                x_m, v_m, R_m, w_m = history[0]
             thrusts, sat, f, M, R_d, e_R, e_w = controller.control(
-                x_m, v_m, R_m, w_m, x_r[k], v_r[k], a_r[k], yaw_r[k], w_r[k], wd_r[k])
+                x_m, v_m, R_m, w_m, x_r[k], v_r[k], a_r[k], yaw_r[k], w_r[k], wd_r[k], dt_control)
             w_cmd = controller.rotor_commands(thrusts, w)
+            if aero is not None:  # the air's wrench on the true state, held over the control period
+                air = wind[k] if wind is not None else np.zeros(3)
+                F_b, M_b = aero_wrench(aero, R, vel_v, rate_v, air, w, rotor_xy)
+                data.xfrc_applied[body, :3] = f_ext + R @ F_b
+                data.xfrc_applied[body, 3:] = tau_ext + R @ M_b
+                aero_log[k] = R @ F_b
+            if wind_log is not None:
+                wind_log[k] = wind[k]
             L["desired_rotation"][k], L["thrust"][k], L["moment"][k] = R_d, f, M
             L["rotor_thrust_cmd"][k], L["rotor_speed_cmd"][k], L["e_R"][k], L["e_omega"][k] = thrusts, w_cmd, e_R, e_w
             saturated[k] = sat
@@ -335,7 +412,8 @@ class Simulator:
                 break
             for _ in range(n_sub):
                 w = w_cmd + (w - w_cmd) * alpha
-                data.ctrl[act_slice] = k_f * w * w
+                w_act = w if motor_n is None else np.maximum(w + motor_n[k], 0.0)
+                data.ctrl[act_slice] = k_f * w_act * w_act
                 mujoco.mj_step(model, data)
 
         crashed = crash_reason is not None
@@ -347,10 +425,65 @@ class Simulator:
             ref_yaw=np.array(ref.yaw[keep]), saturated=saturated[keep],
             **{name: arr[keep] for name, arr in L.items()},
             crashed=crashed, crash_reason=crash_reason, crash_time=float(t[k]) if crashed else None,
+            wind=None if wind_log is None else wind_log[keep], aero_force=None if aero_log is None else aero_log[keep],
             dt_control=dt_control,
             meta={"model": sim.source, "disturbance": asdict(self.disturbance), "controller": asdict(controller.config),
                   "physics_timestep": sim.timestep, "rotor_xy": sp.rotor_xy},
         )
+
+    def open_loop(self, rotor_speed_cmd) -> dict[str, np.ndarray]:
+        """Fly rotor-speed commands without the controller: an interface to compare the dynamics
+        with another simulator's on the same inputs.
+
+        Args:
+            rotor_speed_cmd: (K, 4) commanded rotor speeds [rad/s], one row per control period
+                (clipped to the rotor-speed range; the motors lag them as in :meth:`fly`).
+
+        Returns:
+            dict of (K + 1, ...) arrays: ``t``, ``position``, ``v_world``, ``quat_wxyz``,
+            ``omega_body``, ``rotor_speeds``, ``wind`` (world air velocity [m/s]), ``force``
+            and ``torque`` (the applied external wrench of each period, world frame [N], [N m]).
+            Aerodynamics, wind, motor noise and randomised parameters act as in :meth:`fly`;
+            sensing (noise, latency) does not, nor do the crash checks.
+        """
+        if not self._ready:
+            raise RuntimeError("Simulator.open_loop() before reset()")
+        cmd = np.asarray(rotor_speed_cmd, dtype=float)
+        if cmd.ndim != 2 or cmd.shape[1] != 4 or not np.all(np.isfinite(cmd)):
+            raise ValueError(f"rotor_speed_cmd must be a finite (K, 4) array [rad/s], got shape {cmd.shape}")
+        sim, data, model, sp = self.sim, self.data, self.model, self.sim.params
+        dist, K = self.disturbance, cmd.shape[0]
+        cmd = np.clip(cmd, sp.omega_min, sp.omega_max)
+        wind = self._wind.sample(K + 1) if self._wind is not None else np.zeros((K + 1, 3))
+        motor_n = self._rng.standard_normal((K, 4)) * dist.motor_noise if dist.motor_noise > 0 else None
+        alpha = math.exp(-sim.timestep / (sp.tau_motor * self.draw["motor_tau"]))
+        k_f, w = sp.k_f * self.draw["thrust"], self._w
+        names = ("t", "position", "v_world", "quat_wxyz", "omega_body", "rotor_speeds")
+        out = {n: [] for n in names + ("force", "torque")}
+        rotor_xy, body = np.asarray(sp.rotor_xy), sim.body_id
+        for k in range(K + 1):
+            st = self.state()
+            for n in names:
+                out[n].append(getattr(st, n) if n != "t" else self.time)
+            F, T = np.array(dist.wind_force), np.array(dist.wind_torque)
+            if self._aero is not None:
+                F_b, M_b = aero_wrench(self._aero, st.R, st.v_world, st.omega_body, wind[k], w, rotor_xy)
+                F, T = F + st.R @ F_b, T + st.R @ M_b
+            out["force"].append(F)
+            out["torque"].append(T)
+            if k == K:
+                break
+            data.xfrc_applied[body, :3], data.xfrc_applied[body, 3:] = F, T
+            for _ in range(self.n_sub):
+                w = cmd[k] + (w - cmd[k]) * alpha
+                w_act = w if motor_n is None else np.maximum(w + motor_n[k], 0.0)
+                data.ctrl[sim.actuator_ids] = k_f * w_act * w_act
+                mujoco.mj_step(model, data)
+            self._w = w
+            self.time += self.dt_control
+        res = {n: np.array(v) for n, v in out.items()}
+        res["wind"] = wind
+        return res
 
     def state_log(self) -> FlightLog:
         """A one-sample :class:`FlightLog` of the current state (its own reference, the rotor speeds
@@ -405,6 +538,7 @@ def fly(
     dt_control: float = MAX_DT_CONTROL,
     divergence_bound: float = 1.0,
     floor_margin: float = 0.05,
+    rng: np.random.Generator | None = None,
 ) -> FlightLog:
     """Fly ``reference`` and record the flight (a fresh :class:`Simulator`, flown once).
 
@@ -417,6 +551,8 @@ def fly(
         dt_control: control period [s], at most 0.002 and a whole multiple of the physics timestep.
         divergence_bound: position error [m] beyond which the flight counts as diverged.
         floor_margin: depth [m] below z = 0 at which the body counts as below the floor.
+        rng: the generator of every random draw (noise, turbulence, parameters); default one
+            seeded with ``disturbance.seed``.
 
     Returns:
         FlightLog. The vehicle starts at the reference's initial state: position, velocity, attitude
@@ -429,7 +565,7 @@ def fly(
     K = int(math.floor(reference.duration / dt_control + 1e-9)) + 1
     if K < 2:
         raise ValueError(f"reference lasts {reference.duration} s, shorter than one control period {dt_control} s")
-    sim.reset_to_reference(reference)
+    sim.reset_to_reference(reference, rng=rng)
     return sim.fly(reference)
 
 
@@ -447,6 +583,12 @@ def concatenate_logs(logs: list[FlightLog]) -> FlightLog:
         parts.append({f: getattr(log, f)[start:] for f in arrays})
         end = log.t[-1] if len(log) else end
     last = logs[-1]
+    optional = {}
+    for f in ("wind", "aero_force"):  # kept where every segment has them
+        if all(getattr(log, f) is not None for log in logs):
+            starts = [1 if i and len(log) and abs(log.t[0] - logs[i - 1].t[-1]) < 1e-9 else 0
+                      for i, log in enumerate(logs)]
+            optional[f] = np.concatenate([getattr(log, f)[s0:] for log, s0 in zip(logs, starts)])
     return FlightLog(**{f: np.concatenate([p[f] for p in parts]) for f in arrays}, crashed=last.crashed,
                      crash_reason=last.crash_reason, crash_time=last.crash_time, dt_control=last.dt_control,
-                     meta=dict(last.meta))
+                     meta=dict(last.meta), **optional)

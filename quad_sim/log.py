@@ -37,6 +37,8 @@ class FlightLog:
             None if not crashed.
         crash_time: [s] or None.
         dt_control: control period [s]. meta: free-form facts (model file, disturbance, ...).
+        wind: (K, 3) air velocity the vehicle felt [m/s], world frame, or None (still air).
+        aero_force: (K, 3) aerodynamic force [N], world frame, or None (aerodynamics off).
     """
 
     t: np.ndarray
@@ -62,6 +64,8 @@ class FlightLog:
     crash_time: float | None = None
     dt_control: float = 0.002
     meta: dict[str, Any] = field(default_factory=dict)
+    wind: np.ndarray | None = None
+    aero_force: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.t.shape[0])

@@ -40,6 +40,7 @@ if TYPE_CHECKING:
 __all__ = ["write_rrd", "ENTITIES"]
 
 THRUST_ARROW_SCALE = 0.2  # [m/N] length of the thrust arrow per newton
+WIND_ARROW_SCALE = 0.1  # [s] length of the wind arrow per m/s of air velocity
 ENTITIES = (
     "world/axes", "world/reference_path", "world/flown_path", "world/quad", "world/quad/frame",
     "world/quad/thrust", "plots/position_error", "plots/position_error_norm", "plots/twist/omega",
@@ -143,6 +144,16 @@ def write_rrd(log: "FlightLog", path: str | Path, waypoints: np.ndarray | None =
         for entity, (values, names) in series.items():
             rec.send_columns(entity, indexes=times, columns=rr.Scalars.columns(scalars=values))
             rec.log(entity, rr.SeriesLines(names=names, colors=(_RGB * 2)[: len(names)]), static=True)
+        if log.wind is not None:  # the air the vehicle felt: an arrow at the vehicle, and its components
+            rec.send_columns("world/wind", indexes=times,
+                             columns=rr.Arrows3D.columns(vectors=WIND_ARROW_SCALE * log.wind, origins=log.position))
+            rec.log("world/wind", rr.Arrows3D.from_fields(colors=[[0, 190, 220]], radii=[0.003]), static=True)
+            series_w = {"plots/wind": (log.wind, ["w_x", "w_y", "w_z"])}
+            if log.aero_force is not None:
+                series_w["plots/aero_force"] = (log.aero_force, ["F_x", "F_y", "F_z"])
+            for entity, (values, names) in series_w.items():
+                rec.send_columns(entity, indexes=times, columns=rr.Scalars.columns(scalars=values))
+                rec.log(entity, rr.SeriesLines(names=names, colors=_RGB[: len(names)]), static=True)
         if log.crashed:
             rec.set_time("sim_time", duration=float(log.crash_time))
             rec.log("events", rr.TextLog(f"crash: {log.crash_reason}", level=rr.TextLogLevel.ERROR))

@@ -41,6 +41,9 @@ def add_course_args(p: argparse.ArgumentParser) -> None:
 
 def build_parser(p: argparse.ArgumentParser) -> None:
     add_course_args(p)
+    p.add_argument("--physics", choices=("ideal", "realistic", "windy"), default="ideal",
+                   help="the world flown in (quad_sim.presets): ideal; realistic (drag, light turbulence, mocap "
+                        "noise, 10 ms latency, +-10 %% parameters); windy (outdoor wind and gusts)")
     p.add_argument("--wind", type=float, nargs=3, default=None, metavar=("FX", "FY", "FZ"),
                    help="constant wind force on the vehicle [N], world frame")
     p.add_argument("--rrd", type=Path, default=Path("flight.rrd"), help="Rerun recording to write")
@@ -129,9 +132,11 @@ def run(args: argparse.Namespace) -> int:
     course, plan, quad, not_converged, plan_s = plan_from_args(args)
     refine = not args.no_refine
     ref = plan.reference(dt=0.01)
-    disturbance = quad_sim.Disturbance(wind_force=tuple(args.wind)) if args.wind else None
+    extra = {"wind_force": tuple(args.wind)} if args.wind else {}
+    disturbance = quad_sim.preset(args.physics, seed=args.seed, **extra)
+    controller = quad_sim.GeometricController(quad.params, quad_sim.controller_config(args.physics))
     t1 = time.perf_counter()
-    log = quad_sim.fly(ref, quad, disturbance=disturbance)
+    log = quad_sim.fly(ref, quad, controller, disturbance=disturbance)
     fly_s = time.perf_counter() - t1
     reached = waypoints_reached(log.position, plan.goals)
     rrd = None
@@ -152,6 +157,7 @@ def run(args: argparse.Namespace) -> int:
         "crash_reason": log.crash_reason,
         "saturation_share": float(log.saturation_share),
         "checkpoint": args.checkpoint,
+        "physics": args.physics,
         "refine": refine,
         "replan": args.replan,
         "seed": args.seed,
@@ -184,7 +190,7 @@ def _print_table(s: dict) -> None:
         ("recording", s["rrd"] or "-"),
     ]
     w = max(len(r[0]) for r in rows)
-    print(f"se3gym fly — checkpoint {s['checkpoint']}, seed {s['seed']}"
+    print(f"se3gym fly — checkpoint {s['checkpoint']}, {s['physics']} physics, seed {s['seed']}"
           + (f", replanning at {s['replan']:.2f}" if s["replan"] else ""))
     for k, v in rows:
         print(f"  {k:<{w}}  {v}")

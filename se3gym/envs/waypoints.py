@@ -56,6 +56,10 @@ class WaypointsConfig:
         plan_dt: sample step of the flat reference built from a plan [s].
         dt_control: control period of the simulator [s].
         divergence_bound: tracking error that counts as a crash [m].
+        physics: the world flown in, a ``quad_sim.presets`` name: ``"ideal"`` (default),
+            ``"realistic"`` (drag, turbulence, mocap noise, latency, +-10 % parameters per reset) or
+            ``"windy"``; with it the preset's controller (``quad_sim.controller_config``). An explicit
+            ``disturbance`` argument replaces the preset's world.
         max_steps_per_waypoint: the episode is truncated after this many steps per waypoint of
             its course (tries at each waypoint, on average) [-]; 64 steps for the default 4 waypoints.
         w_progress [1/m], w_waypoint [-], w_tracking [1/m], w_violation [-], w_time [1/s],
@@ -86,6 +90,7 @@ class WaypointsConfig:
     plan_dt: float = 0.01
     dt_control: float = 0.002
     divergence_bound: float = 0.5
+    physics: str = "ideal"
     max_steps_per_waypoint: int = 16
     w_progress: float = 2.0
     w_waypoint: float = 1.0
@@ -107,6 +112,10 @@ class WaypointsConfig:
                 or self.max_steps_per_waypoint < 1):
             raise ValueError(f"WaypointsConfig.max_steps_per_waypoint must be an int >= 1, got "
                              f"{self.max_steps_per_waypoint!r}")
+        from quad_sim.presets import PRESETS
+
+        if self.physics not in PRESETS:
+            raise ValueError(f"WaypointsConfig.physics must be one of {PRESETS}, got {self.physics!r}")
         if not isinstance(self.n_lookahead, int) or self.n_lookahead < 1:
             raise ValueError(f"WaypointsConfig.n_lookahead must be an int >= 1, got {self.n_lookahead!r}")
         object.__setattr__(self, "leg", _pair(self.leg, "leg"))
@@ -219,7 +228,10 @@ class SE3WaypointsEnv(gym.Env):
         self.gen = resolve_generator(generator)
         self.units = PlanningUnits(length=cfg.length_unit)
         self.quad = quad_sim.Quadrotor.crazyflie() if quad is None else quad
-        self.sim = quad_sim.Simulator(self.quad, disturbance=disturbance, dt_control=cfg.dt_control,
+        if disturbance is None:
+            disturbance = quad_sim.preset(cfg.physics)
+        controller = quad_sim.GeometricController(self.quad.params, quad_sim.controller_config(cfg.physics))
+        self.sim = quad_sim.Simulator(self.quad, controller, disturbance=disturbance, dt_control=cfg.dt_control,
                                       divergence_bound=cfg.divergence_bound)
         p = self.quad.params
         self.W = self.units.metric(p.mass, p.inertia)[None]
