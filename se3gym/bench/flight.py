@@ -3,7 +3,12 @@
 Flies a fixed set of references with the default geometric controller on the Crazyflie model and
 reports, per reference, RMS and max position error, RMS attitude error, thrust-saturation share,
 and the real-time factor (simulated seconds per wall second, best of ``--repeats``, one process,
-the model loaded once outside the timing). Writes ``flight.json`` and ``flight.md``.
+the model loaded once outside the timing). Then, per physics preset (``--physics``, default all of
+``quad_sim.PRESETS``), the figure-eight, the fast circle and ``--courses`` random waypoint courses
+planned by the shipped generator, each over ``--seeds`` seeds, with the plain geometric controller
+(PD) and with the preset's controller (``quad_sim.controller_config``: integral action and drag
+feed-forward outside the ideal world): tracking RMS / max, saturation, crash rate and the
+real-time factor of the loop under that preset. Writes ``flight.json`` and ``flight.md``.
 """
 from __future__ import annotations
 
@@ -44,6 +49,10 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=RESULTS_DIR, help="output folder")
     parser.add_argument("--duration", type=float, default=None, help="cap every reference at this many seconds")
     parser.add_argument("--repeats", type=int, default=3, help="timing repeats per reference (best counts)")
+    parser.add_argument("--physics", nargs="+", default=["ideal,realistic,windy"], metavar="PRESET",
+                        help="physics presets of the per-preset table, comma- or space-separated ('none': skip it)")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds (turbulence, noise, parameters) per preset case")
+    parser.add_argument("--courses", type=int, default=3, help="random 4-waypoint courses per preset (0: none)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -92,6 +101,92 @@ def run(args: argparse.Namespace) -> int:
           f"1-min load average {os.getloadavg()[0]:.1f} at the end); "
           "settle = time until the position error stays within 1 cm (after the step for `step`).\n\n"
           + table + "\n\n" + "\n".join(f"- `{k}`: {v['description']}" for k, v in results.items()))
+    presets = [] if args.physics == ["none"] else _names(args.physics)
+    if presets:
+        per, ptable = preset_table(quad, presets, args)
+        payload["presets"] = per
+        md += ("\n\n## Per physics preset\n\nMean over " + f"{args.seeds} seeds (and {args.courses} random "
+               "courses of 4 waypoints planned by the shipped stage-2 generator, refined); `pd` the plain "
+               "geometric controller, `preset` the preset's controller (integral action k_i = 4 N/(m s) and "
+               "drag feed-forward outside `ideal`, `quad_sim.controller_config`). RTF of the loop under the "
+               "preset (aerodynamics and wind cost time).\n\n" + ptable)
+        print(ptable)
     print(table)
     write_results(args.out, "flight", payload, md)
     return 0
+
+
+def _names(tokens) -> list[str]:
+    from quad_sim import PRESETS
+
+    names = [t for tok in tokens for t in str(tok).replace(",", " ").split()]
+    bad = [n for n in names if n not in PRESETS]
+    if bad or not names:
+        raise ValueError(f"--physics must name some of {', '.join(PRESETS)} (or 'none'), got {tokens}")
+    return list(dict.fromkeys(names))
+
+
+def _course_references(n: int, duration: float | None):
+    """``n`` seeded random courses planned by the shipped stage-2 generator (refined), as references."""
+    from quad_sim import Quadrotor
+    from se3gym.envs.course import random_course
+    from se3gym.envs.segment import resolve_generator
+    from se3gym.envs.synthesis import plan_course
+    from se3gym.envs.units import PlanningUnits
+
+    if n == 0:
+        return {}
+    gen = resolve_generator("stage2")
+    quad, units = Quadrotor.crazyflie(), PlanningUnits()
+    W = units.metric(quad.params.mass, quad.params.inertia)
+    out = {}
+    for i in range(n):
+        plan = plan_course(random_course(4, seed=100 + i), lambda bd, W_: gen.plan(bd, W_, refine=True, warn=False),
+                           W, units)
+        ref = plan.reference(dt=0.01)
+        if duration is not None and ref.duration > duration:
+            ref = ref.resample(ref.t[0] + np.linspace(0.0, duration, max(int(duration / 0.01), 2)))
+        out[f"course_{i}"] = ref
+    return out
+
+
+def preset_table(quad, presets: list[str], args) -> tuple[dict, str]:
+    """The per-preset figures (module docstring): (JSON dict, Markdown table)."""
+    import quad_sim
+    from quad_sim import reference as refs
+
+    if args.seeds < 1 or args.courses < 0:
+        raise ValueError(f"--seeds must be >= 1 and --courses >= 0, got {args.seeds}, {args.courses}")
+    T = (lambda d: d) if args.duration is None else (lambda d: min(d, args.duration))  # noqa: E731
+    references = {"figure_eight": refs.figure_eight(T=T(12.0)),
+                  "fast_circle": refs.circle(radius=1.0, period=1.5, laps=T(4.5) / 1.5)}
+    courses = _course_references(args.courses, args.duration)
+    groups = list(references.items()) + ([("random_courses", list(courses.values()))] if courses else [])
+    out, rows = {}, []
+    for name in presets:
+        for ctrl_name in ("pd", "preset"):
+            cfg = quad_sim.ControllerConfig() if ctrl_name == "pd" else quad_sim.controller_config(name)
+            if ctrl_name == "preset" and name == "ideal":
+                continue  # the same controller
+            ctrl = quad_sim.GeometricController(quad.params, cfg)
+            for label, ref in groups:
+                refs_ = ref if isinstance(ref, list) else [ref]
+                logs, wall, sim_s = [], 0.0, 0.0
+                for r in refs_:
+                    for seed in range(args.seeds):
+                        t0 = time.perf_counter()
+                        log = quad_sim.fly(r, quad, ctrl, disturbance=quad_sim.preset(name),
+                                           rng=np.random.default_rng(seed))
+                        wall += time.perf_counter() - t0
+                        sim_s += log.duration
+                        logs.append(log)
+                rec = {"rms_position_error": float(np.mean([lg.rms_position_error for lg in logs])),
+                       "max_position_error": float(np.max([lg.max_position_error for lg in logs])),
+                       "saturation_share": float(np.mean([lg.saturation_share for lg in logs])),
+                       "crash_rate": float(np.mean([lg.crashed for lg in logs])), "flights": len(logs),
+                       "real_time_factor": sim_s / wall}
+                out.setdefault(name, {}).setdefault(ctrl_name, {})[label] = rec
+                rows.append([name, ctrl_name, label, 1e3 * rec["rms_position_error"], 1e3 * rec["max_position_error"],
+                             rec["saturation_share"], rec["crash_rate"], rec["real_time_factor"]])
+    header = ["preset", "controller", "reference", "RMS err mm", "max err mm", "sat share", "crash rate", "RTF"]
+    return out, markdown_table(header, rows)

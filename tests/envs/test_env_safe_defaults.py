@@ -195,3 +195,17 @@ def test_rerun_render_right_after_reset(tiny, tmp_path):
     env.reset(seed=0)
     path = env.render()
     assert path == tmp_path / "a.rrd" and sum(c.num_rows for c in RrdReader(path).stream().to_chunks()) > 0
+
+
+def test_turbulence_and_randomization_follow_the_reset_seed(tiny):
+    """Under the realistic preset every draw (turbulence, parameters, noise) comes from np_random."""
+    env = SE3WaypointsEnv(generator=tiny, physics="realistic")
+    r = {s: _first_reward(env, s) for s in (1, 2)}
+    assert r[1] != r[2] and _first_reward(env, 1) == r[1]
+    draws = []
+    for s in (5, 5, 6):
+        env.reset(seed=s, options={"course": COURSE})
+        draws.append(env.sim.draw["mass"])
+    assert draws[0] == draws[1] != draws[2]
+    with pytest.raises(ValueError, match="physics must be one of"):
+        WaypointsConfig(physics="stormy")

@@ -8,7 +8,8 @@ from se3gym.bench import flight
 def test_flight_runner_tiny(tmp_path, capsys):
     p = argparse.ArgumentParser()
     flight.build_parser(p)
-    args = p.parse_args(["--out", str(tmp_path), "--duration", "0.2", "--repeats", "1"])
+    args = p.parse_args(["--out", str(tmp_path), "--duration", "0.2", "--repeats", "1", "--physics", "ideal,realistic",
+                         "--seeds", "2", "--courses", "0"])
     assert flight.run(args) == 0
     data = json.loads((tmp_path / "flight.json").read_text())
     assert set(data["results"]) == {"hover", "step", "figure_eight", "fast_circle", "figure_eight_disturbed"}
@@ -19,3 +20,14 @@ def test_flight_runner_tiny(tmp_path, capsys):
     md = (tmp_path / "flight.md").read_text()
     assert "| fast_circle |" in md and "RTF" in md
     assert "| hover |" in capsys.readouterr().out
+    per = data["presets"]
+    assert set(per) == {"ideal", "realistic"} and set(per["ideal"]) == {"pd"} and set(per["realistic"]) == {"pd", "preset"}
+    for name, ctrls in per.items():
+        for ctrl, refs in ctrls.items():
+            assert set(refs) == {"figure_eight", "fast_circle"}
+            for r in refs.values():
+                assert r["flights"] == 2 and r["crash_rate"] == 0 and r["real_time_factor"] > 0
+                assert 0 < r["rms_position_error"] <= r["max_position_error"]
+    # the realistic world costs tracking: drag, turbulence, noise, latency and parameter errors
+    assert per["realistic"]["pd"]["figure_eight"]["rms_position_error"] > 10 * per["ideal"]["pd"]["figure_eight"]["rms_position_error"]
+    assert "## Per physics preset" in md and "| realistic | preset | fast_circle |" in md
