@@ -6,18 +6,14 @@ terms, with its :class:`~se3gym.generator.losses.Multipliers`) on fresh draws fr
 :func:`finetune.data.sample_quad_problems` under ``W_quad`` (planning units). The loop,
 :func:`run_finetune`, is shared with stage 2, which adds its terms through an :class:`Objective`.
 
-The generator's ``se3gym.generator.train.train`` draws its own synthetic problems and has no hook for
-another data source, so this module has its own (thin) loop; it reuses that module's learning-rate
-schedule ``lr_at`` and validation ``evaluate``, and the checkpoint helpers of
-``se3gym.generator.checkpoint`` (atomic snapshots ``out_dir/last.pt`` with optimizer, multipliers and
-step; resume; a model-only export with ``meta``).
+The optimisation loop is the one pretraining uses (:mod:`se3gym.generator.loop`: schedule, atomic
+snapshots ``out_dir/last.pt`` with optimizer, multipliers and step, resume, CSV log, stops); this
+module brings its data source and objective as the loop's hooks, the validation ``evaluate`` of
+``se3gym.generator.train``, and a model-only export with ``meta`` at the end.
 """
 from __future__ import annotations
 
-import csv
 import dataclasses
-import math
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,6 +24,7 @@ from se3gym.envs.units import PlanningUnits
 from se3gym.generator import checkpoint as ckpt
 from se3gym.generator.losses import LossConfig, Multipliers, loss_terms, total_loss
 from se3gym.generator.model import Generator
+from se3gym.generator import loop
 from se3gym.generator.train import LoopConfig, evaluate, lr_at
 
 
@@ -102,7 +99,7 @@ def run_finetune(fc: FinetuneConfig, data: QuadDataConfig, make_objective, *, st
     """
     dtype = _dtype(fc.dtype)  # (thread policy is the caller's: the command sets fc.threads)
     out = Path(fc.out_dir)
-    last, log_path = out / "last.pt", out / "log.csv"
+    last = out / "last.pt"
     gen = Generator.load(fc.init).to(dtype)
     init_meta = dict(getattr(gen, "meta", {}))
     gen.train()
@@ -113,72 +110,35 @@ def run_finetune(fc: FinetuneConfig, data: QuadDataConfig, make_objective, *, st
     opt = torch.optim.AdamW(gen.parameters(), lr=fc.lr, weight_decay=fc.weight_decay)
     step0, elapsed0, metrics = 0, 0.0, {}
     if resume and last.exists():
-        snap = ckpt.read(last)
-        gen.load_state_dict({k: v.to(dtype) for k, v in snap["state_dict"].items()})
-        opt.load_state_dict(snap["optimizer"])
-        obj.load_state_dict(snap["multipliers"])
-        step0, elapsed0, metrics = int(snap["step"]), float(snap["elapsed_s"]), dict(snap["meta"].get("metrics", {}))
+        step0, elapsed0, metrics, mult_state = loop.resume_state(last, gen, opt, dtype)
+        obj.load_state_dict(mult_state)
         log(f"resumed from {last} at step {step0}")
     meta = {"stage": stage, "init": str(fc.init), "init_meta_data": init_meta.get("data", {}),
             "finetune": dataclasses.asdict(fc), "quad_data": _data_dict(data), "loss": obj.loss.to_dict(),
             **(extra_meta or {})}
 
-    def snapshot(step: int, elapsed: float) -> None:
-        p = ckpt.payload(gen, {**meta, "metrics": metrics, "step": step, "elapsed_s": elapsed})
-        p.update(optimizer=opt.state_dict(), multipliers=obj.state_dict(), step=step, elapsed_s=elapsed)
-        ckpt.atomic_save(p, last)
-
-    from tqdm.auto import tqdm
-
-    bar = tqdm(total=fc.steps, initial=step0, disable=not fc.progress, desc=f"se3gym finetune {stage}",
-               mininterval=5.0, dynamic_ncols=True)
-    t_start = t_ckpt = time.perf_counter()
-    step, elapsed = step0, elapsed0
-    while step < fc.steps:
+    def batch_loss(step: int):
         batch = sample_quad_problems(fc.batch, params, data, seed=fc.seed * 1_000_003 + step, dtype=dtype,
                                      gen_limits=gen.cfg.limits)
-        for grp in opt.param_groups:
-            grp["lr"] = lr_at(fc, step)
         plan, _ = gen(batch.boundary(), batch.W)
-        loss, means = obj(plan, batch, step)
-        if not math.isfinite(means["loss"]):
-            raise FloatingPointError(f"non-finite loss at step {step}: {means}")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        gnorm = float(torch.nn.utils.clip_grad_norm_(gen.parameters(), fc.grad_clip))
-        opt.step()
-        obj.update(means)
-        step += 1
-        elapsed = elapsed0 + time.perf_counter() - t_start
-        bar.update(1)
-        bar.set_postfix(loss=f"{means['loss']:.3g}", pose=f"{means.get('pose', 0):.3g}", refresh=False)
-        if step % fc.eval_every == 0 or step == fc.steps:
-            gen.eval()
-            with torch.no_grad():
-                vplan, _ = gen(val.boundary(), val.W)
-                _, vmeans = obj(vplan, val, 1)
-            metrics = {"step": step, "elapsed_s": round(elapsed, 1), "lr": lr_at(fc, step - 1), "grad_norm": gnorm,
-                       **{f"train_{k}": v for k, v in means.items()},
-                       **{f"val_{k}": v for k, v in vmeans.items() if k not in ("loss",)},
-                       "val_loss": vmeans["loss"], **evaluate(gen, val.problems)}
-            gen.train()
-            new = not log_path.exists()
-            log_path.parent.mkdir(parents=True, exist_ok=True)
-            with open(log_path, "a", newline="") as fh:
-                w = csv.DictWriter(fh, fieldnames=list(metrics), extrasaction="ignore")
-                if new:
-                    w.writeheader()
-                w.writerow(metrics)
-            log(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in metrics.items()
-                         if not k.startswith("train_") or k == "train_loss"))
-        stop = elapsed > 60.0 * fc.max_minutes or (fc.stop_after > 0 and step - step0 >= fc.stop_after)
-        if time.perf_counter() - t_ckpt > fc.checkpoint_every_s or step == fc.steps or stop:
-            snapshot(step, elapsed)
-            t_ckpt = time.perf_counter()
-        if stop:
-            log(f"stopping at step {step} (max_minutes={fc.max_minutes}, stop_after={fc.stop_after})")
-            break
-    bar.close()
+        return obj(plan, batch, step)
+
+    def measure(step: int, elapsed: float, gnorm: float, means: dict) -> dict:
+        gen.eval()
+        with torch.no_grad():
+            vplan, _ = gen(val.boundary(), val.W)
+            _, vmeans = obj(vplan, val, 1)
+        row = {"step": step, "elapsed_s": round(elapsed, 1), "lr": lr_at(fc, step - 1), "grad_norm": gnorm,
+               **{f"train_{k}": v for k, v in means.items()},
+               **{f"val_{k}": v for k, v in vmeans.items() if k not in ("loss",)},
+               "val_loss": vmeans["loss"], **evaluate(gen, val.problems)}
+        gen.train()
+        return row
+
+    hooks = loop.Hooks(batch_loss=batch_loss, after_step=lambda step, means: obj.update(means), measure=measure,
+                       extra_state=obj.state_dict, log_key=lambda k: not k.startswith("train_") or k == "train_loss")
+    metrics, step, elapsed = loop.run(gen, gen, opt, fc, hooks, meta=meta, desc=f"se3gym finetune {stage}",
+                                      step0=step0, elapsed0=elapsed0, metrics=metrics, log=log)
     gen.eval()
     if fc.export and step >= fc.steps:
         ckpt.save(gen, fc.export, {**meta, "metrics": metrics, "step": step, "elapsed_s": elapsed})

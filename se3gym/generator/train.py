@@ -17,7 +17,6 @@ problems, gradients are averaged by DDP (gloo on the CPU); rank 0 writes logs an
 """
 from __future__ import annotations
 
-import csv
 import dataclasses
 import hashlib
 import math
@@ -29,7 +28,8 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
-from se3gym.generator import checkpoint as ckpt
+from se3gym.generator import checkpoint as ckpt, loop
+from se3gym.generator.loop import lr_at  # noqa: F401  (the schedule, also imported from here)
 from se3gym.generator.data import FAMILIES, PHASES, DataConfig, ProblemSet, sample_problems
 from se3gym.generator.losses import LossConfig, Multipliers, loss_terms, total_loss
 from se3gym.generator.model import Generator, GeneratorConfig, features
@@ -216,13 +216,6 @@ def draw(cells: list[tuple[str, str]], n: int, data: DataConfig, seed: int, dtyp
     return ProblemSet.cat(sets)
 
 
-def lr_at(cfg: TrainConfig, step: int) -> float:
-    if step < cfg.warmup:
-        return cfg.lr * (step + 1) / cfg.warmup
-    x = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
-    return cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1.0 + math.cos(math.pi * min(x, 1.0)))
-
-
 @torch.no_grad()
 def evaluate(gen: Generator, ps: ProblemSet, n_steps: int = 64) -> dict[str, float]:
     """Mean raw pose error, dynamic violation, objective J + 50 T, T and finiteness on ``ps``."""
@@ -269,7 +262,7 @@ def train(run: RunConfig, resume: bool = True, log=print) -> tuple[dict, Generat
     rank, world = _dist()
     dtype = {"float32": torch.float32, "float64": torch.float64}[tc.dtype]
     out = Path(tc.out_dir)
-    last, log_path = out / "last.pt", out / "log.csv"
+    last = out / "last.pt"
     torch.manual_seed(_seed(tc.seed, "init"))
     gen = Generator(run.generator).to(dtype)
     cells_all = [(f, p) for f in FAMILIES for p in PHASES]
@@ -291,84 +284,53 @@ def train(run: RunConfig, resume: bool = True, log=print) -> tuple[dict, Generat
     mult = Multipliers(lc, start_lambda)
     step0, elapsed0, metrics = 0, 0.0, {}
     if resume and last.exists():
-        obj = ckpt.read(last)
-        gen.load_state_dict({k: v.to(dtype) for k, v in obj["state_dict"].items()})
-        opt.load_state_dict(obj["optimizer"])
-        mult = Multipliers(lc, obj["multipliers"])
-        step0, elapsed0, metrics = int(obj["step"]), float(obj["elapsed_s"]), dict(obj["meta"].get("metrics", {}))
+        step0, elapsed0, metrics, mult_state = loop.resume_state(last, gen, opt, dtype)
+        mult = Multipliers(lc, mult_state)
         if rank == 0:
             log(f"resumed from {last} at step {step0}")
     model = torch.nn.parallel.DistributedDataParallel(gen) if world > 1 else gen
     meta = {"data": data_version(run.data, tc.dtype), "run": run.to_dict(), "world_size": world}
-
-    def snapshot(step: int, elapsed: float) -> None:
-        if rank != 0:
-            return
-        p = ckpt.payload(gen, {**meta, "metrics": metrics, "step": step, "elapsed_s": elapsed})
-        p.update(optimizer=opt.state_dict(), multipliers=mult.state_dict(), step=step, elapsed_s=elapsed)
-        ckpt.atomic_save(p, last)
-
-    from tqdm.auto import tqdm
-
-    bar = tqdm(total=tc.steps, initial=step0, disable=not tc.progress or rank != 0, desc="se3gym train",
-               mininterval=5.0, dynamic_ncols=True)
-    t_start, t_ckpt = time.perf_counter(), time.perf_counter()
     per_rank = tc.batch // world + (1 if rank < tc.batch % world else 0)
-    step, elapsed = step0, elapsed0
-    while step < tc.steps:
+
+    def batch_loss(step: int):
         nf, nph = stage_at(tc, step)
         cells = [(f, p) for f in FAMILIES[:nf] for p in PHASES[:nph]]
         ps = draw(cells, per_rank, run.data, _seed(tc.seed, step, rank), dtype)
         bd = ps.boundary()
-        for grp in opt.param_groups:
-            grp["lr"] = lr_at(tc, step)
         plan, _ = model(bd, ps.W)
-        with_el = step % lc.el_every == 0
         terms = loss_terms(plan, bd, ps.W, lc, run.generator.limits, run.generator.s, run.generator.variant,
-                           with_el=with_el)
-        loss, means = total_loss(terms, lc, mult, el_factor=float(lc.el_every))
-        opt.zero_grad(set_to_none=True)
-        if not math.isfinite(means["loss"]):
-            raise FloatingPointError(f"non-finite loss at step {step}: {means}")
-        loss.backward()
-        gnorm = float(torch.nn.utils.clip_grad_norm_(gen.parameters(), tc.grad_clip))
-        opt.step()
+                           with_el=step % lc.el_every == 0)
+        return total_loss(terms, lc, mult, el_factor=float(lc.el_every))
+
+    def after_step(step: int, means: dict) -> None:
         cons = {k: means[k] for k in ("pose", "dyn", "bnd") if k in means}
         if world > 1:
             t = torch.tensor([cons[k] for k in sorted(cons)], dtype=torch.float64)
             dist.all_reduce(t)
             cons = dict(zip(sorted(cons), (t / world).tolist()))
         mult.update(cons)
-        step += 1
-        elapsed = elapsed0 + time.perf_counter() - t_start
-        bar.update(1)
-        bar.set_postfix(stage=f"{nf}x{nph}", loss=f"{means['loss']:.3g}", pose=f"{means.get('pose', 0):.3g}",
-                        dyn=f"{means.get('dyn', 0):.3g}", refresh=False)
-        if step % tc.eval_every == 0 or step == tc.steps:
-            if rank == 0:
-                gen.eval()
-                metrics = {"step": step, "elapsed_s": round(elapsed, 1), "stage": f"{nf}x{nph}",
-                           "lr": lr_at(tc, step - 1), "grad_norm": gnorm,
-                           **{f"train_{k}": v for k, v in means.items()},
-                           **{f"lambda_{k}": v for k, v in mult.values.items()}, **evaluate(gen, val)}
-                gen.train()
-                new = not log_path.exists()
-                log_path.parent.mkdir(parents=True, exist_ok=True)
-                with open(log_path, "a", newline="") as fh:
-                    w = csv.DictWriter(fh, fieldnames=list(metrics))
-                    if new:
-                        w.writeheader()
-                    w.writerow(metrics)
-                log(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in metrics.items()))
-        stop = elapsed > 60.0 * tc.max_minutes or (tc.stop_after > 0 and step - step0 >= tc.stop_after)
-        if time.perf_counter() - t_ckpt > tc.checkpoint_every_s or step == tc.steps or stop:
-            snapshot(step, elapsed)
-            t_ckpt = time.perf_counter()
-        if stop:
-            if rank == 0:
-                log(f"stopping at step {step} (max_minutes={tc.max_minutes}, stop_after={tc.stop_after})")
-            break
-    bar.close()
+
+    def measure(step: int, elapsed: float, gnorm: float, means: dict):
+        if rank != 0:
+            return None
+        nf, nph = stage_at(tc, step - 1)
+        gen.eval()
+        row = {"step": step, "elapsed_s": round(elapsed, 1), "stage": f"{nf}x{nph}", "lr": lr_at(tc, step - 1),
+               "grad_norm": gnorm, **{f"train_{k}": v for k, v in means.items()},
+               **{f"lambda_{k}": v for k, v in mult.values.items()}, **evaluate(gen, val)}
+        gen.train()
+        return row
+
+    def postfix(step: int, means: dict) -> dict:
+        nf, nph = stage_at(tc, step)
+        return {"stage": f"{nf}x{nph}", "loss": f"{means['loss']:.3g}", "pose": f"{means.get('pose', 0):.3g}",
+                "dyn": f"{means.get('dyn', 0):.3g}"}
+
+    t_start = time.perf_counter()
+    hooks = loop.Hooks(batch_loss=batch_loss, after_step=after_step, measure=measure, postfix=postfix,
+                       extra_state=lambda: mult.state_dict())
+    metrics, step, _ = loop.run(gen, model, opt, tc, hooks, meta=meta, desc="se3gym train", step0=step0,
+                                elapsed0=elapsed0, metrics=metrics, main_process=rank == 0, log=log)
     if world > 1:  # the replicas must agree: largest parameter difference to rank 0
         diff = torch.zeros((), dtype=torch.float64)
         for p in gen.parameters():

@@ -21,6 +21,7 @@ The coefficient series and switch points are :mod:`se3gym.geometry._series`' (fl
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import itertools
 import math
 import os
@@ -43,19 +44,43 @@ except ImportError:  # pragma: no cover - exercised only where numba is missing
     def njit(f):
         return f
 
-_TORCH_ONLY = os.environ.get("SE3GYM_KERNELS", "").lower() == "torch"
+#: The backends of the pose sweep, refinement and feature passes: the compiled kernels, or the torch
+#: reference paths.
+BACKENDS = ("compiled", "torch")
+# The backend of the current context (thread, task): chosen with use_backend(...); its default is
+# the process's, "torch" where SE3GYM_KERNELS=torch (read once, at import) and "compiled" otherwise.
+_BACKEND: contextvars.ContextVar[str] = contextvars.ContextVar(
+    "se3gym_kernels_backend", default="torch" if os.environ.get("SE3GYM_KERNELS", "").lower() == "torch" else "compiled")
+
+
+def backend() -> str:
+    """The backend calls in this context take: ``"compiled"`` (where numba is there) or ``"torch"``."""
+    return _BACKEND.get() if AVAILABLE else "torch"
+
+
+@contextlib.contextmanager
+def use_backend(name: str):
+    """Within the block (this thread or task only), calls take backend ``name`` (:data:`BACKENDS`);
+    the previous choice is restored afterwards."""
+    if name not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {name!r}")
+    token = _BACKEND.set(name)
+    try:
+        yield
+    finally:
+        _BACKEND.reset(token)
 
 
 def enabled() -> bool:
-    """The compiled kernels are used (numba importable and ``SE3GYM_KERNELS`` is not ``torch``)."""
-    return AVAILABLE and not _TORCH_ONLY
+    """The compiled kernels are used in this context (numba importable, backend ``"compiled"``)."""
+    return backend() == "compiled"
 
 
 def set_enabled(flag: bool) -> bool:
-    """Switch the kernels on or off (tests and benchmarks compare both); returns the old state."""
-    global _TORCH_ONLY
+    """Choose the backend of the current context without a block (tests compare both); returns
+    whether the kernels were on. Prefer :func:`use_backend`."""
     old = enabled()
-    _TORCH_ONLY = not flag
+    _BACKEND.set("compiled" if flag else "torch")
     return old
 
 
@@ -85,12 +110,9 @@ def disk_cached(*modules) -> bool | None:
 @contextlib.contextmanager
 def torch_paths():
     """Within the block, every call takes the torch paths (the reference; tests and benchmarks
-    compare the two); the previous state is restored afterwards."""
-    old = set_enabled(False)
-    try:
+    compare the two): ``use_backend("torch")``."""
+    with use_backend("torch"):
         yield
-    finally:
-        set_enabled(old)
 
 
 def run(kernel, n: int, *args, threads: int | None = None) -> None:

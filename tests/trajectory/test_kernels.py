@@ -128,3 +128,23 @@ def test_log_poses_matches_torch_and_declines_autograd(dtype):
     assert _kernels.log_poses(g.clone().requires_grad_(True)) is None  # autograd: the torch log
     with _kernels.torch_paths():
         assert _kernels.log_poses(g) is None
+
+
+def test_backend_choice_is_explicit_and_scoped():
+    """``use_backend`` chooses for the block and this thread only; bad names are refused."""
+    import threading
+
+    default = _kernels.backend()
+    seen = {}
+    with _kernels.use_backend("torch"):
+        assert _kernels.backend() == "torch" and not _kernels.enabled()
+        t = threading.Thread(target=lambda: seen.update(other=_kernels.backend()))
+        t.start()
+        t.join()
+        with _kernels.use_backend("compiled"):
+            assert _kernels.backend() == ("compiled" if _kernels.AVAILABLE else "torch")
+        assert _kernels.backend() == "torch"
+    assert _kernels.backend() == default and seen["other"] == default  # another thread keeps its own
+    with pytest.raises(ValueError, match="backend must be one of"):
+        with _kernels.use_backend("cuda"):
+            pass
