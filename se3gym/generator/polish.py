@@ -207,6 +207,98 @@ def residual_jacobian(a: Tensor, T: Tensor, L: Tensor, s: int, M: Tensor, nodes:
     return R.reshape(b, Q * 6), J.reshape(b, Q * 6, -1)
 
 
+class _PolishProblem:
+    """The problems of one :func:`polish_energy` call and the named steps of its iteration: the
+    plan's coefficients, the pose and energy residuals, the merit, the constrained Gauss-Newton
+    (KKT) step and the corrected candidate. ``dyn``/``w_dyn`` hold the limit penalty once set."""
+
+    h_t = 1e-5  # central-difference step in log T
+
+    def __init__(self, a0, M, g_target, W, s, n_steps, a0_of_T, alpha_t):
+        self.a0, self.M, self.W, self.s, self.n_steps = a0, M, W, s, n_steps
+        self.a0_of_T, self.free_T, self.alpha_t = a0_of_T, a0_of_T is not None, alpha_t
+        self.nv = 6 * M.shape[0]
+        self.nx = self.nv + int(self.free_T)
+        self.nodes, weights = gauss_legendre(s * (M.shape[1] - 1) + 1, torch.float64)
+        self.sw = weights.sqrt()
+        self.L = torch.linalg.cholesky(W)
+        self.gamma = christoffel(W)
+        self.Winv = metric_inverse(W)
+        self.g_inv = se3.inverse(g_target)
+        self.grid = jacobian_grid(M, n_steps)
+        self.dyn, self.w_dyn = None, None
+
+    def base(self, Tv: Tensor, idx: Tensor) -> Tensor:
+        """The coefficients at ``c = 0`` of the problems ``idx`` (they follow T when T is free)."""
+        return self.a0_of_T(Tv, idx) if self.free_T else self.a0[idx]
+
+    def pose_res(self, c: Tensor, Tv: Tensor, idx: Tensor) -> Tensor:
+        return pose_jacobian(self.base(Tv, idx) + c @ self.M, Tv, self.g_inv[idx], self.n_steps, self.M,
+                             with_jacobian=False)[0]
+
+    def residuals(self, a: Tensor, Tv: Tensor, idx: Tensor) -> Tensor:
+        """Energy residuals, then the limit excess (with limits)."""
+        R = _residuals(a, Tv, self.L[idx], self.s, self.nodes, self.sw)
+        return R if self.dyn is None else torch.cat((R, self.dyn.residuals(a, Tv, self.w_dyn[idx])), -1)
+
+    def objective(self, c: Tensor, Tv: Tensor, idx: Tensor) -> Tensor:
+        return (self.residuals(self.base(Tv, idx) + c @ self.M, Tv, idx).square().sum(-1)
+                + self.alpha_t * Tv * self.free_T)
+
+    def merit(self, c: Tensor, Tv: Tensor, rho: Tensor, idx: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(merit, objective, |r|_W^2) of the problems ``idx``."""
+        J = self.objective(c, Tv, idx)
+        r = self.pose_res(c, Tv, idx)
+        e = (r * (self.W[idx] @ r.unsqueeze(-1)).squeeze(-1)).sum(-1).clamp_min(0)
+        return J + rho * e.sqrt(), J, e
+
+    def kkt_step(self, ci: Tensor, Ti: Tensor, mui: Tensor, idx: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The damped constrained Gauss-Newton step of the problems ``idx``: (step (b, nx), pose
+        multipliers (b, 6), pose Jacobian (b, 6, nx))."""
+        f64, nv, nx, b = torch.float64, self.nv, self.nx, idx.numel()
+        a = self.base(Ti, idx) + ci @ self.M
+        R0, JR = residual_jacobian(a, Ti, self.L[idx], self.s, self.M, self.nodes, self.sw, self.gamma[idx])
+        if self.dyn is not None:
+            Rd, Jd = self.dyn.jacobian(a, Ti, self.w_dyn[idx], self.M)
+            R0, JR = torch.cat((R0, Rd), 1), torch.cat((JR, Jd), 1)
+        r, Jp = pose_jacobian(a, Ti, self.g_inv[idx], self.n_steps, self.M, grid=self.grid)  # (b, 6), (b, 6, nv)
+        if self.free_T:  # log T column by central differences; the time term as one more residual
+            h_t = self.h_t
+            Tp, Tm = Ti * math.exp(h_t), Ti * math.exp(-h_t)
+            dR = (self.residuals(self.base(Tp, idx) + ci @ self.M, Tp, idx)
+                  - self.residuals(self.base(Tm, idx) + ci @ self.M, Tm, idx)) / (2 * h_t)
+            dr = (self.pose_res(ci, Tp, idx) - self.pose_res(ci, Tm, idx)) / (2 * h_t)
+            rt = (self.alpha_t * Ti).sqrt()
+            JR = torch.cat((torch.cat((JR, dR[..., None]), -1),
+                            torch.cat((torch.zeros(b, 1, nv, dtype=f64), 0.5 * rt[:, None, None]), -1)), 1)
+            R0 = torch.cat((R0, rt[:, None]), -1)
+            Jp = torch.cat((Jp, dr[..., None]), -1)
+        H = JR.transpose(-1, -2) @ JR
+        g = (JR.transpose(-1, -2) @ R0.unsqueeze(-1)).squeeze(-1)
+        dH = torch.diagonal(H, dim1=-2, dim2=-1).clamp_min(1e-12 * H.diagonal(dim1=-2, dim2=-1).amax(-1, keepdim=True))
+        K = torch.zeros(b, nx + 6, nx + 6, dtype=f64)
+        K[:, :nx, :nx] = H + (mui[:, None] * dH).diag_embed()
+        K[:, :nx, nx:] = Jp.transpose(-1, -2)
+        K[:, nx:, :nx] = Jp
+        sol = torch.linalg.solve(K, torch.cat((-g, -r), -1).unsqueeze(-1)).squeeze(-1)
+        return sol[:, :nx], sol[:, nx:], Jp
+
+    def candidate(self, ci: Tensor, Ti: Tensor, step: Tensor, Jp: Tensor, idx: Tensor, lo: float,
+                  hi: float) -> tuple[Tensor, Tensor]:
+        """The step's candidate (c, T): T changes by at most 30 % inside its bounds, and a
+        second-order correction (against the Maratos effect: a minimum-norm step in c back onto the
+        pose constraint with the current Jacobian) lets the merit see the curvature of r."""
+        nv = self.nv
+        cand = ci + step[:, :nv].reshape(ci.shape)
+        T_c = Ti
+        if self.free_T:
+            T_c = torch.exp((Ti.log() + step[:, nv].clamp(-0.3, 0.3)).clamp(lo, hi))
+        Jc = Jp[..., :nv]
+        soc = Jc.transpose(-1, -2) @ torch.linalg.solve(Jc @ Jc.transpose(-1, -2),
+                                                        self.pose_res(cand, T_c, idx).unsqueeze(-1))
+        return cand - soc.squeeze(-1).reshape(ci.shape), T_c
+
+
 def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor, W: Tensor, s: int,
                   n_steps: int, *, iterations: int = 4, mu0: float = 1e-6, a0_of_T=None,
                   alpha_t: float = 0.0, T_bounds: tuple[float, float] = (T_EPS, T_MAX),
@@ -242,52 +334,17 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     Returns:
         :class:`PolishResult` (the pose is *not* yet refined to tolerance: run ``gauss_newton``).
     """
-    B, _, n_c = c0.shape
-    nv = 6 * n_c
-    free_T = a0_of_T is not None
-    nx = nv + int(free_T)
-    f64 = torch.float64
-    nodes, weights = gauss_legendre(s * (M.shape[1] - 1) + 1, f64)
-    sw = weights.sqrt()
-    L = torch.linalg.cholesky(W)
-    gamma = christoffel(W)
-    Winv = metric_inverse(W)
-    g_inv = se3.inverse(g_target)
-    grid = jacobian_grid(M, n_steps)
+    prob = _PolishProblem(a0, M, g_target, W, s, n_steps, a0_of_T, alpha_t)
+    B, f64 = c0.shape[0], torch.float64
     lo, hi = math.log(T_bounds[0]), math.log(T_bounds[1])
-    h_t = 1e-5  # central-difference step in log T
     everyone = torch.arange(B)
-
-    def base(Tv: Tensor, idx: Tensor) -> Tensor:
-        return a0_of_T(Tv, idx) if free_T else a0[idx]
-
-    def pose_res(c: Tensor, Tv: Tensor, idx: Tensor) -> Tensor:
-        return pose_jacobian(base(Tv, idx) + c @ M, Tv, g_inv[idx], n_steps, M, with_jacobian=False)[0]
-
-    dyn, w_dyn = None, None
-
-    def res_all(a: Tensor, Tv: Tensor, idx: Tensor) -> Tensor:
-        """Energy residuals, then the limit excess (with limits)."""
-        R = _residuals(a, Tv, L[idx], s, nodes, sw)
-        return R if dyn is None else torch.cat((R, dyn.residuals(a, Tv, w_dyn[idx])), -1)
-
-    def objective(c: Tensor, Tv: Tensor, idx: Tensor) -> Tensor:
-        return res_all(base(Tv, idx) + c @ M, Tv, idx).square().sum(-1) + alpha_t * Tv * free_T
-
-    def merit(c: Tensor, Tv: Tensor, rho: Tensor, idx: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """(merit, objective, |r|_W^2) of the problems ``idx``."""
-        J = objective(c, Tv, idx)
-        r = pose_res(c, Tv, idx)
-        e = (r * (W[idx] @ r.unsqueeze(-1)).squeeze(-1)).sum(-1).clamp_min(0)
-        return J + rho * e.sqrt(), J, e
-
     c, T = c0.clone(), T.clone()
     if limits is not None:  # the penalty weight, relative to the start's objective
         if not (dyn_weight > 0 and math.isfinite(dyn_weight)) or int(dyn_points) < 1:
             raise ValueError(f"dyn_weight must be > 0 and dyn_points >= 1, got {dyn_weight!r}, {dyn_points!r}")
-        o0 = objective(c, T, everyone)  # (no limits yet: the start's plain objective)
-        dyn, w_dyn = DynPenalty(limits, s, M.shape[1], int(dyn_points)), dyn_weight * o0.clamp_min(1e-12)
-    _, J0, e0 = merit(c, T, torch.zeros(B, dtype=f64), everyone)
+        o0 = prob.objective(c, T, everyone)  # (no limits yet: the start's plain objective)
+        prob.dyn, prob.w_dyn = DynPenalty(limits, s, M.shape[1], int(dyn_points)), dyn_weight * o0.clamp_min(1e-12)
+    _, J0, e0 = prob.merit(c, T, torch.zeros(B, dtype=f64), everyone)
     J, e = J0.clone(), e0.clone()  # objective and pose error of the current iterate
     # the best iterate near the pose constraint (the exact-penalty weight is only estimated from the
     # multipliers, so an accepted step can trade pose error for energy): what is returned
@@ -299,48 +356,16 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     active = torch.ones(B, dtype=torch.bool)
     for _ in range(iterations):
         idx = active.nonzero().squeeze(-1)
-        b = idx.numel()
-        if b == 0:
+        if idx.numel() == 0:
             break
         ci, Ti, mui = c[idx], T[idx], mu[idx]
-        a = base(Ti, idx) + ci @ M
-        R0, JR = residual_jacobian(a, Ti, L[idx], s, M, nodes, sw, gamma[idx])  # (b, m), (b, m, nv)
-        if dyn is not None:
-            Rd, Jd = dyn.jacobian(a, Ti, w_dyn[idx], M)
-            R0, JR = torch.cat((R0, Rd), 1), torch.cat((JR, Jd), 1)
-        r, Jp = pose_jacobian(a, Ti, g_inv[idx], n_steps, M, grid=grid)  # (b, 6), (b, 6, nv)
-        if free_T:  # log T column by central differences; the time term as one more residual
-            Tp, Tm = Ti * math.exp(h_t), Ti * math.exp(-h_t)
-            dR = (res_all(base(Tp, idx) + ci @ M, Tp, idx) - res_all(base(Tm, idx) + ci @ M, Tm, idx)) / (2 * h_t)
-            dr = (pose_res(ci, Tp, idx) - pose_res(ci, Tm, idx)) / (2 * h_t)
-            rt = (alpha_t * Ti).sqrt()
-            JR = torch.cat((torch.cat((JR, dR[..., None]), -1),
-                            torch.cat((torch.zeros(b, 1, nv, dtype=f64), 0.5 * rt[:, None, None]), -1)), 1)
-            R0 = torch.cat((R0, rt[:, None]), -1)
-            Jp = torch.cat((Jp, dr[..., None]), -1)
-        H = JR.transpose(-1, -2) @ JR
-        g = (JR.transpose(-1, -2) @ R0.unsqueeze(-1)).squeeze(-1)
-        dH = torch.diagonal(H, dim1=-2, dim2=-1).clamp_min(1e-12 * H.diagonal(dim1=-2, dim2=-1).amax(-1, keepdim=True))
-        K = torch.zeros(b, nx + 6, nx + 6, dtype=f64)
-        K[:, :nx, :nx] = H + (mui[:, None] * dH).diag_embed()
-        K[:, :nx, nx:] = Jp.transpose(-1, -2)
-        K[:, nx:, :nx] = Jp
-        sol = torch.linalg.solve(K, torch.cat((-g, -r), -1).unsqueeze(-1)).squeeze(-1)
-        step, lam = sol[:, :nx], sol[:, nx:]
+        step, lam, Jp = prob.kkt_step(ci, Ti, mui, idx)
         # exact-penalty weight: above the multipliers' size in the W^-1 norm (dual to |r|_W)
-        lam_w = (lam * (Winv[idx] @ lam.unsqueeze(-1)).squeeze(-1)).sum(-1).clamp_min(0).sqrt()
+        lam_w = (lam * (prob.Winv[idx] @ lam.unsqueeze(-1)).squeeze(-1)).sum(-1).clamp_min(0).sqrt()
         rhoi = torch.maximum(rho[idx], 2.0 * lam_w)
         m_old = J[idx] + rhoi * e[idx].sqrt()  # the merit at the current iterate, with the updated weight
-        cand = ci + step[:, :nv].reshape(ci.shape)
-        T_c = Ti
-        if free_T:  # at most a 30 % change of T per step, inside the bounds
-            T_c = torch.exp((Ti.log() + step[:, nv].clamp(-0.3, 0.3)).clamp(lo, hi))
-        # second-order correction (against the Maratos effect): a minimum-norm step in c back onto
-        # the pose constraint with the current Jacobian, so the merit sees the curvature of r
-        Jc = Jp[..., :nv]
-        soc = Jc.transpose(-1, -2) @ torch.linalg.solve(Jc @ Jc.transpose(-1, -2), pose_res(cand, T_c, idx).unsqueeze(-1))
-        cand = cand - soc.squeeze(-1).reshape(ci.shape)
-        m_new, J_new, e_new = merit(cand, T_c, rhoi, idx)
+        cand, T_c = prob.candidate(ci, Ti, step, Jp, idx, lo, hi)
+        m_new, J_new, e_new = prob.merit(cand, T_c, rhoi, idx)
         ok = torch.isfinite(m_new) & (m_new < m_old)
         c[idx] = torch.where(ok[:, None, None], cand, ci)
         T[idx] = torch.where(ok, T_c, Ti)
