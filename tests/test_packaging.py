@@ -109,3 +109,17 @@ def test_wheel_install_flies_from_any_folder(wheel, tmp_path):
     assert "waypoints reached" in run(str(venv / "bin" / "se3gym"), "fly", "--waypoints", "2", "--no-rrd")
     run(str(venv / "bin" / "se3gym"), "rl", "eval", "--episodes", "1", "--n-waypoints", "1")
     assert (work / "runs" / "rl_eval" / "rl_eval.json").is_file()
+
+
+def test_gymnasium_finds_the_env_without_an_import_of_se3gym(tmp_path):
+    """Gymnasium 1.x loads no entry-point plugins, so ``"se3gym:SE3Waypoints-v0"`` (which imports the
+    package) is the way without ``import se3gym``; after the import the plain id works for
+    ``make`` and ``make_vec``."""
+    code = ("import sys, gymnasium\nassert 'se3gym' not in sys.modules\n"
+            "env = gymnasium.make('se3gym:SE3Waypoints-v0', n_waypoints=1)\n"
+            "assert 'se3gym' in sys.modules and env.spec.id == 'SE3Waypoints-v0'\n"
+            "v = gymnasium.make_vec('SE3Waypoints-v0', num_envs=2, vectorization_mode='sync', n_waypoints=1)\n"
+            "obs, _ = v.reset(seed=0)\nassert obs.shape[0] == 2\nprint('ok')")
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip().endswith("ok")
