@@ -212,7 +212,6 @@ def sample_quad_problems(n: int, params, cfg: QuadDataConfig | None = None, seed
     lim = limits or QuadLimits.from_params(params)
     glim = gen_limits or Limits()
     rng = np.random.default_rng(seed)
-    ell = cfg.units.length
     u = np.linspace(0.0, 1.0, cfg.check_points)
     counts = [n // len(cfg.phases) + (1 if i < n % len(cfg.phases) else 0) for i in range(len(cfg.phases))]
     parts = []
@@ -227,7 +226,7 @@ def sample_quad_problems(n: int, params, cfg: QuadDataConfig | None = None, seed
             T, b, c, moves0, movesT = _sample_curves(m, phase, cfg, rng)
             st, x, y = _states(T, b, c, u, params.mass, params.inertia)
             ok = lim.feasible_np(st)
-            ends = _end_data(st, x, ell)
+            ends = _end_data(st, x, cfg.units)
             for key, moves in (("xi0", moves0), ("dxi0", moves0), ("xiT", movesT), ("dxiT", movesT)):
                 ends[key] = ends[key] * moves[:, None]  # a rest end is exactly at rest (round-off ~1e-16)
             for order, (a0, a1) in enumerate(((ends["xi0"], ends["xiT"]), (ends["dxi0"], ends["dxiT"]))):
@@ -245,16 +244,18 @@ def sample_quad_problems(n: int, params, cfg: QuadDataConfig | None = None, seed
     return _to_problems(parts, params, cfg.units, glim, dtype)
 
 
-def _end_data(st, x, ell: float) -> dict[str, np.ndarray]:
-    """Relative pose (planning units), end twists and twist derivatives, start attitude."""
+def _end_data(st, x, units: PlanningUnits) -> dict[str, np.ndarray]:
+    """Relative pose, end twists and twist derivatives (planning units: ``units``' length and time),
+    start attitude."""
+    ell = units.length
     R, omega, omega_dot = st.R, st.omega, st.omega_dot
     out = {}
     for name, i in (("0", 0), ("T", -1)):
         Ri = R[:, i]
         v = np.einsum("nji,nj->ni", Ri, x[1][:, i])  # R^T x_dot
         v_dot = np.einsum("nji,nj->ni", Ri, x[2][:, i]) - np.cross(omega[:, i], v)
-        out["xi" + name] = np.concatenate((omega[:, i], v / ell), -1)
-        out["dxi" + name] = np.concatenate((omega_dot[:, i], v_dot / ell), -1)
+        out["xi" + name] = units.twist_to_planning(np.concatenate((omega[:, i], v), -1))
+        out["dxi" + name] = units.twist_to_planning(np.concatenate((omega_dot[:, i], v_dot), -1), order=1)
     g = np.zeros((R.shape[0], 4, 4))
     R0, RT = R[:, 0], R[:, -1]
     g[:, :3, :3] = np.swapaxes(R0, -1, -2) @ RT
@@ -276,5 +277,5 @@ def _to_problems(parts: list[dict], params, units: PlanningUnits, glim: Limits, 
                     score_metric=(ev[:, -1] / ev[:, 0]).expand(N).clone(),
                     score_rate=rate_score(t["xi0"], t["xiT"], t["dxi0"], t["dxiT"], glim),
                     reversed=torch.zeros(N, dtype=torch.bool), perturbed=torch.zeros(N, dtype=torch.bool),
-                    group=torch.arange(N), T_hint=t["T"])
+                    group=torch.arange(N), T_hint=units.time_to_planning(t["T"]))
     return QuadProblems(ps, t["R0"])

@@ -148,7 +148,7 @@ def run_finetune(fc: FinetuneConfig, data: QuadDataConfig, make_objective, *, st
 
 def _data_dict(data: QuadDataConfig) -> dict:
     d = dataclasses.asdict(data)
-    d["units"] = {"length": data.units.length}
+    d["units"] = {"length": data.units.length, "time": data.units.time}
     d["phases"] = list(data.phases)
     d["T_range"] = list(data.T_range)
     return d

@@ -102,7 +102,8 @@ def stage2_terms(plan, batch: QuadProblems, limits: QuadLimits, units, points: i
 class Stage2Objective(Objective):
     """Stage 2's loss (module docstring); ``ref`` is the frozen stage-1 generator."""
 
-    def __init__(self, gen: Generator, loss: LossConfig, quad: QuadPenaltyConfig, ref: Generator, params=None):
+    def __init__(self, gen: Generator, loss: LossConfig, quad: QuadPenaltyConfig, ref: Generator, params=None,
+                 units=None):
         super().__init__(gen, loss)
         from se3gym.envs.units import PlanningUnits
 
@@ -110,7 +111,7 @@ class Stage2Objective(Objective):
         for p in self.ref.parameters():
             p.requires_grad_(False)
         self.limits = quad.limits(params or quad_params())
-        self.units = PlanningUnits()
+        self.units = PlanningUnits() if units is None else units  # the data's: its SI terms use the same units
         self.qmult = QuadMultipliers(quad)
 
     def __call__(self, plan, batch: QuadProblems, step: int):
@@ -173,7 +174,7 @@ def train_stage2(cfg: Stage2Config, resume: bool = True, log=print) -> tuple[dic
     dtype = {"float32": torch.float32, "float64": torch.float64}[cfg.finetune.dtype]
     ref = Generator.load(ref_path).to(dtype)
     meta = {"anchor": str(ref_path), "quad": {k: getattr(cfg.quad, k) for k in cfg.quad.__dataclass_fields__}}
-    return run_finetune(cfg.finetune, cfg.data, lambda gen: Stage2Objective(gen, cfg.loss, cfg.quad, ref),
+    return run_finetune(cfg.finetune, cfg.data, lambda gen: Stage2Objective(gen, cfg.loss, cfg.quad, ref, units=cfg.data.units),
                         stage="stage2", resume=resume, extra_meta=meta, log=log)
 
 

@@ -37,6 +37,9 @@ def add_course_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--replan", type=float, nargs="?", const=0.3, default=None, metavar="FRACTION",
                    help="replan at this fraction of every segment towards a moved goal (default 0.3 if given)")
     p.add_argument("--no-refine", action="store_true", help="fly the raw network plans (no exact-pose refinement)")
+    p.add_argument("--agility", type=float, default=1.0,
+                   help="planning time unit 1/agility: speeds x agility (<= 0.5 m/s at 1), accelerations x "
+                        "agility^2 (<= 1 m/s^2), body rates x agility (<= 3 rad/s), durations / agility")
 
 
 def build_parser(p: argparse.ArgumentParser) -> None:
@@ -92,7 +95,7 @@ def plan_from_args(args: argparse.Namespace):
     gen = load_generator(args.checkpoint)
     gen.eval()
     quad = quad_sim.Quadrotor.crazyflie()
-    units = PlanningUnits()
+    units = PlanningUnits.agile(args.agility)
     check_twist_limits(course, gen.cfg.limits, units)
     W = units.metric(quad.params.mass, quad.params.inertia)
     refine = not args.no_refine
@@ -113,7 +116,8 @@ def plan_from_args(args: argparse.Namespace):
     if compile_s > 1.0:
         print(f"compiled the planning kernels in {compile_s:.0f} s")
     t0 = time.perf_counter()
-    plan = plan_course(course, planner, W, units, replan_fraction=args.replan, seed=args.seed)
+    plan = plan_course(course, planner, W, units, replan_fraction=args.replan, seed=args.seed,
+                       pass_speed=0.15 * args.agility)
     return course, plan, quad, not_converged, time.perf_counter() - t0
 
 
@@ -158,6 +162,9 @@ def run(args: argparse.Namespace) -> int:
         "saturation_share": float(log.saturation_share),
         "checkpoint": args.checkpoint,
         "physics": args.physics,
+        "agility": args.agility,
+        "mean_speed": float(np.mean(np.linalg.norm(log.velocity, axis=1))),
+        "max_speed": float(np.linalg.norm(log.velocity, axis=1).max()),
         "refine": refine,
         "replan": args.replan,
         "seed": args.seed,

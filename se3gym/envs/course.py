@@ -255,15 +255,17 @@ def check_twist_limits(course: Course, limits, units) -> None:
     import torch
 
     ell = float(units.length)
+    tau = float(units.time)
     for name, arr, order, unit in (("twist", course.twists, 0, ("rad/s", "m/s")),
                                    ("twist_dot", course.twist_dots, 1, ("rad/s^2", "m/s^2"))):
         b_ang, b_lin = limits.bounds(order)
         for k in range(course.K):
             if not np.all(np.isfinite(arr[k])):
                 continue
-            xi = units.twist_to_planning(torch.as_tensor(arr[k], dtype=torch.float64)).numpy()
-            for part, sl, b, scale, u in (("angular", slice(0, 3), b_ang, 1.0, unit[0]),
-                                          ("linear", slice(3, 6), b_lin, ell, unit[1])):
+            xi = units.twist_to_planning(torch.as_tensor(arr[k], dtype=torch.float64), order=order).numpy()
+            t_scale = tau ** -(order + 1)  # planning -> SI of this derivative
+            for part, sl, b, scale, u in (("angular", slice(0, 3), b_ang, t_scale, unit[0]),
+                                          ("linear", slice(3, 6), b_lin, ell * t_scale, unit[1])):
                 n = float(np.linalg.norm(xi[sl]))
                 if n > b * (1.0 + 1e-9):
                     raise ValueError(f"waypoint {k + 1}: the {part} part of its {name} has norm {n * scale:.4g} {u}, "

@@ -88,8 +88,8 @@ def _plan_one(planner: Planner, W: Tensor, units: PlanningUnits, g0: np.ndarray,
     f64 = lambda a: torch.as_tensor(np.asarray(a, dtype=float), dtype=torch.float64)  # noqa: E731
     I = torch.eye(4, dtype=torch.float64)
     bd = Boundary(I, units.pose_to_planning(f64(rel)), units.twist_to_planning(f64(xi0)),
-                  units.twist_to_planning(f64(xiT)), units.twist_to_planning(f64(dxi0)),
-                  units.twist_to_planning(f64(dxiT)))
+                  units.twist_to_planning(f64(xiT)), units.twist_to_planning(f64(dxi0), order=1),
+                  units.twist_to_planning(f64(dxiT), order=1))
     t0 = time.perf_counter()
     with torch.no_grad():
         poly = planner(bd[None], W[None])

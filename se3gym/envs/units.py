@@ -12,8 +12,17 @@ length unit ``ell = QUAD_LENGTH_UNIT = 0.25 m``:
 * a displacement of up to 0.75 m is up to 3 units (the training ball, ``course.MAX_SEGMENT``); the
   speed limit of 2 units/s is 0.5 m/s and 4 units/s^2 is 1 m/s^2: gentle flight for a vehicle with
   thrust-to-weight 3.6;
-* angles and time are unchanged: a twist ``(omega, v)`` [rad/s, m/s] is ``(omega, v / ell)`` in
-  planning units, and so is every time derivative of it; poses keep R and divide d by ell.
+* angles are unchanged; with the default time unit tau0 = 1 s a twist ``(omega, v)`` [rad/s, m/s]
+  is ``(omega, v / ell)`` in planning units, and so is every time derivative of it; poses keep R
+  and divide d by ell.
+
+The **time unit** tau0 (``PlanningUnits(time=tau0)``, or ``PlanningUnits.agile(a)`` with the agility
+a = 1 / tau0) poses faster flights as the same planning problems: planning time t' = t / tau0, so a
+twist's k-th derivative maps as ``xi'^(k) = tau0^(k+1) (omega^(k), v^(k) / ell)``, durations as
+``T = tau0 T'``, the energy ``J_s`` (under the planning metric) as ``J_s = tau0^(1 - 2 s) J_s'`` and the
+free-T objective's time weight as ``alpha_t = tau0^(-2 s) alpha_t'`` (so ``J_s + alpha_t T`` is the
+planning objective times ``tau0^(1 - 2 s)``: the same optimum). Agility a reaches speeds a x 0.5
+m/s, accelerations a^2 x 1 m/s^2 and body rates a x 3 rad/s (:meth:`PlanningUnits.envelope`).
 
 ``se3gym fly`` and ``SE3Waypoints-v0`` both plan through :class:`PlanningUnits`, so they pose the
 generator the same problems.
@@ -41,14 +50,44 @@ class PlanningUnits:
 
     Attributes:
         length: the planning length unit ell [m]; SI length = ell x planning length.
+        time: the planning time unit tau0 [s]; SI time = tau0 x planning time (1: today's gentle
+            regime; 1 / agility for faster flight).
     """
 
     length: float = QUAD_LENGTH_UNIT
+    time: float = 1.0
 
     def __post_init__(self) -> None:
-        ok = isinstance(self.length, (int, float)) and not isinstance(self.length, bool)
-        if not (ok and math.isfinite(self.length) and self.length > 0):
-            raise ValueError(f"PlanningUnits.length must be a finite number > 0 [m], got {self.length!r}")
+        for name, unit in (("length", "m"), ("time", "s")):
+            v = getattr(self, name)
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool)
+            if not (ok and math.isfinite(v) and v > 0):
+                raise ValueError(f"PlanningUnits.{name} must be a finite number > 0 [{unit}], got {v!r}")
+
+    @classmethod
+    def agile(cls, agility: float, length: float = QUAD_LENGTH_UNIT) -> "PlanningUnits":
+        """Units for flight ``agility`` times faster than the gentle regime (time unit 1 / agility)."""
+        if not (isinstance(agility, (int, float)) and not isinstance(agility, bool) and math.isfinite(agility)
+                and agility > 0):
+            raise ValueError(f"agility must be a finite number > 0, got {agility!r}")
+        return cls(length=length, time=1.0 / float(agility))
+
+    @property
+    def agility(self) -> float:
+        return 1.0 / self.time
+
+    def envelope(self, limits=None) -> dict[str, float]:
+        """The SI envelope the generator's limits (``se3gym.problem.Limits``, default ``Limits()``)
+        reach in these units: ``speed`` [m/s], ``acceleration`` [m/s^2], ``body_rate`` [rad/s],
+        ``angular_acceleration`` [rad/s^2], ``segment`` (longest leg [m], 3 length units) and
+        ``T_max`` [s]."""
+        from se3gym.problem import Limits
+
+        lim = Limits() if limits is None else limits
+        (w0, v0), (w1, v1) = lim.bounds(0), lim.bounds(1)
+        ell, tau = self.length, self.time
+        return {"speed": v0 * ell / tau, "acceleration": v1 * ell / tau**2, "body_rate": w0 / tau,
+                "angular_acceleration": w1 / tau**2, "segment": 3.0 * ell, "T_max": lim.T_max * tau}
 
     # --- metric --------------------------------------------------------------------------------
     def metric(self, mass: float, inertia, dtype: torch.dtype = torch.float64) -> Tensor:
@@ -79,29 +118,55 @@ class PlanningUnits:
         out[..., :3, 3] = g[..., :3, 3] * self.length
         return out
 
-    def twist_to_planning(self, xi: Tensor) -> Tensor:
-        """(..., 6) SI twist, or any time derivative of one [rad/s, m/s] -> planning (v / ell)."""
-        out = xi.clone()
-        out[..., 3:] = xi[..., 3:] / self.length
+    def twist_to_planning(self, xi: Tensor, order: int = 0) -> Tensor:
+        """(..., 6) SI twist (``order`` 0) or its ``order``-th time derivative [rad/s^(k+1), m/s^(k+1)]
+        -> planning units: ``tau0^(k+1) (omega, v / ell)``."""
+        k = self._order(order)
+        out = xi * self.time ** (k + 1)
+        out[..., 3:] = out[..., 3:] / self.length
         return out
 
-    def twist_from_planning(self, xi: Tensor) -> Tensor:
-        """(..., 6) planning twist (or derivative) -> SI (v x ell)."""
-        out = xi.clone()
-        out[..., 3:] = xi[..., 3:] * self.length
+    def twist_from_planning(self, xi: Tensor, order: int = 0) -> Tensor:
+        """(..., 6) planning twist (or its ``order``-th derivative) -> SI, the inverse of
+        :meth:`twist_to_planning`."""
+        k = self._order(order)
+        out = xi / self.time ** (k + 1)
+        out[..., 3:] = out[..., 3:] * self.length
         return out
 
-    def _poly(self, poly: TwistPolynomial, factor: float) -> TwistPolynomial:
+    @staticmethod
+    def _order(order) -> int:
+        if isinstance(order, bool) or not isinstance(order, int) or order < 0:
+            raise ValueError(f"order must be an int >= 0, got {order!r}")
+        return order
+
+    def time_to_planning(self, t):
+        """SI time or duration [s] -> planning time (t / tau0)."""
+        return t / self.time
+
+    def time_from_planning(self, t):
+        """Planning time -> SI [s] (t x tau0)."""
+        return t * self.time
+
+    def energy_from_planning(self, J, s: int):
+        """``J_s`` of a planning-unit plan (planning metric) -> the SI plan's, ``tau0^(1 - 2 s) J'``."""
+        return J * self.time ** (1 - 2 * s)
+
+    def alpha_t_from_planning(self, alpha_t: float, s: int) -> float:
+        """The free-T objective's time weight in SI time for a planning weight ``alpha_t``."""
+        return alpha_t * self.time ** (-2 * s)
+
+    def _poly(self, poly: TwistPolynomial, angular: float, linear: float, T_factor: float) -> TwistPolynomial:
         a = poly.normalized
-        s = torch.ones(6, 1, dtype=a.dtype, device=a.device)
-        s[3:] = factor
-        return TwistPolynomial.from_normalized(a * s, poly.T)
+        s = torch.full((6, 1), angular, dtype=a.dtype, device=a.device)
+        s[3:] = linear
+        return TwistPolynomial.from_normalized(a * s, poly.T * T_factor)
 
     def poly_to_planning(self, poly: TwistPolynomial) -> TwistPolynomial:
-        """An SI twist polynomial in planning units (linear rows / ell, same duration)."""
-        return self._poly(poly, 1.0 / self.length)
+        """An SI twist polynomial in planning units (rows x tau0, linear rows / ell, duration / tau0)."""
+        return self._poly(poly, self.time, self.time / self.length, 1.0 / self.time)
 
     def poly_from_planning(self, poly: TwistPolynomial) -> TwistPolynomial:
-        """A planning-unit twist polynomial in SI (linear rows x ell, same duration); its poses from
-        I are the planning poses with translations x ell."""
-        return self._poly(poly, self.length)
+        """A planning-unit twist polynomial in SI (rows / tau0, linear rows x ell, duration x tau0);
+        its poses from I are the planning poses with translations x ell."""
+        return self._poly(poly, 1.0 / self.time, self.length / self.time, self.time)

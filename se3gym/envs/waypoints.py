@@ -47,6 +47,8 @@ class WaypointsConfig:
             max_turn: largest heading change per leg [rad].
         pass_speed: speed through intermediate waypoints without given twists [m/s].
         length_unit: planning length unit [m] (``se3gym.envs.units``).
+        agility: planning time unit 1 / agility [1/s]: speeds x agility, accelerations x agility^2,
+            durations / agility (``PlanningUnits.agile``; 1 is the gentle regime).
         reach_radius: a waypoint is reached when the segment ends this close to it [m].
         n_lookahead: upcoming waypoints in the observation [-].
         residual_scale_c: action 1 adds this to a free coefficient [planning twist units].
@@ -81,6 +83,7 @@ class WaypointsConfig:
     max_turn: float = math.pi / 2
     pass_speed: float = 0.15
     length_unit: float = QUAD_LENGTH_UNIT
+    agility: float = 1.0
     reach_radius: float = 0.1
     n_lookahead: int = 2
     residual_scale_c: float = 0.1
@@ -124,7 +127,7 @@ class WaypointsConfig:
         if len(start) != 3 or not all(math.isfinite(v) for v in start):
             raise ValueError(f"WaypointsConfig.start must be 3 finite numbers [m], got {self.start!r}")
         object.__setattr__(self, "start", start)
-        positive = ("pass_speed", "length_unit", "reach_radius", "plan_dt", "dt_control", "divergence_bound",
+        positive = ("pass_speed", "length_unit", "agility", "reach_radius", "plan_dt", "dt_control", "divergence_bound",
                     "tilt_limit", "rate_limit", "obs_clip", "max_turn", "violation_cap", "tracking_cap")
         for name in positive + ("residual_scale_c", "residual_scale_tau"):
             v = getattr(self, name)
@@ -226,7 +229,7 @@ class SE3WaypointsEnv(gym.Env):
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
         self.render_mode, self.rrd_path = render_mode, Path(rrd_path)
         self.gen = resolve_generator(generator)
-        self.units = PlanningUnits(length=cfg.length_unit)
+        self.units = PlanningUnits(length=cfg.length_unit, time=1.0 / cfg.agility)
         self.quad = quad_sim.Quadrotor.crazyflie() if quad is None else quad
         if disturbance is None:
             disturbance = quad_sim.preset(cfg.physics)
@@ -296,7 +299,7 @@ class SE3WaypointsEnv(gym.Env):
         rel = u.pose_to_planning(torch.as_tensor(np.linalg.solve(g0, self._goals[k]), dtype=_F64))
         xi0 = u.twist_to_planning(torch.as_tensor(np.concatenate((s.omega_body, s.R.T @ s.v_world)), dtype=_F64))
         xiT = u.twist_to_planning(torch.as_tensor(self._xiT[k], dtype=_F64))
-        dxiT = u.twist_to_planning(torch.as_tensor(self._dxiT[k], dtype=_F64))
+        dxiT = u.twist_to_planning(torch.as_tensor(self._dxiT[k], dtype=_F64), order=1)
         b0, b1 = self.limits.bounds(0), self.limits.bounds(1)
         parts = [_clamp_rates(xi0, b0), _clamp_rates(xiT, b0), _clamp_rates(self._dxi_plan, b1),
                  _clamp_rates(dxiT, b1)]
@@ -318,7 +321,7 @@ class SE3WaypointsEnv(gym.Env):
             else:
                 parts.append(np.zeros(6))
         p = self._proposal
-        parts += [p.c[0].reshape(-1).numpy(), [float(p.tau[0]), float(p.T[0])]]
+        parts += [p.c[0].reshape(-1).numpy(), [float(p.tau[0]), float(self.units.time_from_planning(p.T[0]))]]
         obs = np.concatenate([np.asarray(q, dtype=float).reshape(-1) for q in parts])
         return np.clip(np.nan_to_num(obs, nan=0.0), -cfg.obs_clip, cfg.obs_clip).astype(np.float32)
 
@@ -347,8 +350,8 @@ class SE3WaypointsEnv(gym.Env):
         R_plan = (g0 @ poly_si.poses(len(ref) - 1).numpy())[:, :3, :3]
         feas = feasibility(ref, R_plan, self.quad.params)
         log = self.sim.fly(ref)
-        T_flown = torch.tensor([log.t[-1] - log.t[0]], dtype=_F64)
-        self._dxi_plan = plan_poly.twist(T_flown, order=1)[0].detach()
+        T_flown = self.units.time_to_planning(torch.tensor([log.t[-1] - log.t[0]], dtype=_F64))
+        self._dxi_plan = plan_poly.twist(T_flown, order=1)[0].detach()  # planning units, as plan_poly
         return [log], [feas]
 
     def step(self, action):

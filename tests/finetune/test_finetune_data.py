@@ -49,9 +49,11 @@ def test_twist_derivative_is_derivative_of_body_twist():
     T, b, c, _, _ = _sample_curves(20, "MM", QuadDataConfig(), rng)
     p, ell, u0, h = params(), 0.25, 0.37, 1e-5
 
-    def ends(u):
+    from se3gym.envs.units import PlanningUnits
+
+    def ends(u, time=1.0):
         st, x, _ = _states(T, b, c, np.array([u, 1.0]), p.mass, p.inertia)
-        return _end_data(st, x, ell)
+        return _end_data(st, x, PlanningUnits(length=ell, time=time))
 
     lo, mid, hi = ends(u0 - h), ends(u0), ends(u0 + h)
     fd = (hi["xi0"] - lo["xi0"]) / (2 * h * T[:, None])
@@ -61,6 +63,11 @@ def test_twist_derivative_is_derivative_of_body_twist():
     d = np.einsum("nji,nj->ni", st.R[:, 0], x[0][:, 1] - x[0][:, 0]) / ell
     np.testing.assert_allclose(mid["g"][:, :3, 3], d, atol=1e-12)
     np.testing.assert_allclose(mid["g"][:, :3, :3], np.swapaxes(st.R[:, 0], -1, -2) @ st.R[:, 1], atol=1e-12)
+    # with a time unit tau0 the twist scales by tau0, its derivative by tau0^2 (the pose not at all)
+    fast = ends(u0, time=0.5)
+    np.testing.assert_allclose(fast["xi0"], 0.5 * mid["xi0"], rtol=1e-12)
+    np.testing.assert_allclose(fast["dxi0"], 0.25 * mid["dxi0"], rtol=1e-12)
+    np.testing.assert_allclose(fast["g"], mid["g"], rtol=0, atol=0)
 
 
 def test_curves_are_feasible_along_the_way():

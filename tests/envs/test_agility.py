@@ -1,0 +1,37 @@
+"""Agility: SI flights posed to the generator through the planning time unit fly faster and still
+reach their waypoints (se3gym fly and the env)."""
+import json
+
+import numpy as np
+import pytest
+
+from se3gym.cli import main
+
+
+def _fly(capsys, *extra):
+    assert main(["fly", "--waypoints", "3", "--seed", "1", "--no-rrd", "--json", *extra]) == 0
+    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
+def test_agile_flight_reaches_its_waypoints_faster(capsys):
+    slow, fast = _fly(capsys), _fly(capsys, "--agility", "2.5")
+    assert slow["waypoints_reached"] == fast["waypoints_reached"] == 3 and not fast["crashed"]
+    assert fast["total_time"] == pytest.approx(slow["total_time"] / 2.5, rel=0.05)  # durations / agility
+    assert fast["mean_speed"] == pytest.approx(2.5 * slow["mean_speed"], rel=0.1)  # speeds x agility
+    assert fast["refine_not_converged"] == 0 and fast["agility"] == 2.5
+    with pytest.raises(SystemExit):
+        main(["fly", "--agility", "fast"])
+
+
+def test_env_agility_scales_the_segments():
+    from se3gym.envs.waypoints import SE3WaypointsEnv
+
+    course = {"waypoints": [{"position": [0.4, 0.0, 1.1], "yaw": 0.3}]}
+    times = {}
+    for a in (1.0, 2.0):
+        env = SE3WaypointsEnv(generator="stage2", agility=a)
+        env.reset(seed=0, options={"course": course})
+        _, _, term, _, info = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
+        assert term and info["is_success"]
+        times[a] = info["segment_time"]
+    assert times[2.0] == pytest.approx(times[1.0] / 2, rel=0.05)
