@@ -143,9 +143,28 @@ class FlightLog:
             "crash_time": self.crash_time,
         }
 
+    def planned_vs_flown_attitude(self, t_plan: np.ndarray, R_plan: np.ndarray) -> np.ndarray:
+        """(K,) angle [rad] between the planned attitude (``R_plan`` (M, 3, 3) at times ``t_plan`` (M,)
+        on the flight's clock, interpolated on SO(3)) and the flown one at every sample: what a user
+        who planned an SE(3) motion gets."""
+        from quad_sim.so3np import exp as so3_exp, log as so3_log
+
+        t_plan, R_plan = np.asarray(t_plan, dtype=float), np.asarray(R_plan, dtype=float)
+        if t_plan.ndim != 1 or R_plan.shape != t_plan.shape + (3, 3) or t_plan.size < 2:
+            raise ValueError(f"need t_plan (M,) and R_plan (M, 3, 3) with M >= 2, got {t_plan.shape}, {R_plan.shape}")
+        t = np.clip(self.t, t_plan[0], t_plan[-1])
+        j = np.clip(np.searchsorted(t_plan, t, side="right") - 1, 0, t_plan.size - 2)
+        s = ((t - t_plan[j]) / (t_plan[j + 1] - t_plan[j]))[:, None]
+        Rj = R_plan[j]
+        rel = so3_log(np.swapaxes(Rj, -1, -2) @ R_plan[j + 1])
+        R = Rj @ so3_exp(s * rel)
+        return angle(np.swapaxes(R, -1, -2) @ self.rotation)
+
     # --- files ---------------------------------------------------------------------------------
-    def to_rerun(self, path: str | Path, waypoints: np.ndarray | None = None) -> Path:
-        """Write a Rerun recording (``.rrd``) of this flight; see :mod:`quad_sim.rerun_log`."""
+    def to_rerun(self, path: str | Path, waypoints: np.ndarray | None = None, plan=None) -> Path:
+        """Write a Rerun recording (``.rrd``) of this flight; ``plan``: optional ``(t (M,), g (M, 4, 4))``
+        planned poses on the flight's clock, shown as the planned body frame beside the flown one
+        (see :mod:`quad_sim.rerun_log`)."""
         from quad_sim.rerun_log import write_rrd
 
-        return write_rrd(self, path, waypoints=waypoints)
+        return write_rrd(self, path, waypoints=waypoints, plan=plan)

@@ -13,6 +13,8 @@ world/flown_path          ``LineStrips3D`` of the flown position                
 world/quad                body pose ``Transform3D`` (translation, quaternion)      K
 world/quad/frame          arms and rotor discs in the body frame                   static
 world/quad/thrust         ``Arrows3D`` collective thrust along body z, 0.2 m/N     K
+world/quad/axes           the flown body frame's x, y, z axes (6 cm)               static
+world/plan, world/plan/axes  the planned body frame (when a plan is given)          M
 plots/position_error      x, y, z position error [m]                               K
 plots/position_error_norm |position error| [m]                                     K
 plots/twist/omega         body rates Ω [rad/s]                                     K
@@ -41,6 +43,7 @@ __all__ = ["write_rrd", "ENTITIES"]
 
 THRUST_ARROW_SCALE = 0.2  # [m/N] length of the thrust arrow per newton
 WIND_ARROW_SCALE = 0.1  # [s] length of the wind arrow per m/s of air velocity
+BODY_AXES_LENGTH = 0.06  # [m] the body-frame axis triads (flown and planned)
 ENTITIES = (
     "world/axes", "world/reference_path", "world/flown_path", "world/quad", "world/quad/frame",
     "world/quad/thrust", "plots/position_error", "plots/position_error_norm", "plots/twist/omega",
@@ -76,13 +79,15 @@ def _blueprint():
 
 
 def write_rrd(log: "FlightLog", path: str | Path, waypoints: np.ndarray | None = None, *,
-              rotor_xy: np.ndarray | None = None, application_id: str = "se3gym_flight") -> Path:
+              rotor_xy: np.ndarray | None = None, application_id: str = "se3gym_flight", plan=None) -> Path:
     """Write ``log`` as a Rerun recording to ``path``.
 
     Args:
         log: the flight.
         path: output ``.rrd`` file (parent folders are created).
         waypoints: optional (P, 3) world points [m] to mark.
+        plan: optional ``(t (M,), g (M, 4, 4))`` planned poses on the flight's clock: the planned body
+            frame (``world/plan``, an axis triad) moves beside the flown one (``world/quad/axes``).
         rotor_xy: (4, 2) rotor positions [m] for the drawn frame; default ``log.meta["rotor_xy"]``
             (``fly`` records it), else the shipped Crazyflie layout.
         application_id: the Rerun application id.
@@ -144,6 +149,17 @@ def write_rrd(log: "FlightLog", path: str | Path, waypoints: np.ndarray | None =
         for entity, (values, names) in series.items():
             rec.send_columns(entity, indexes=times, columns=rr.Scalars.columns(scalars=values))
             rec.log(entity, rr.SeriesLines(names=names, colors=(_RGB * 2)[: len(names)]), static=True)
+        triad = rr.Arrows3D(vectors=BODY_AXES_LENGTH * np.eye(3), colors=_RGB[:3], radii=0.002)
+        rec.log("world/quad/axes", triad, static=True)
+        if plan is not None:  # the planned SE(3) motion: its body frame, on the same timeline
+            t_p, g_p = (np.asarray(a, dtype=float) for a in plan)
+            if t_p.ndim != 1 or g_p.shape != t_p.shape + (4, 4) or not np.all(np.isfinite(g_p)):
+                raise ValueError(f"plan must be (t (M,), g (M, 4, 4)) finite, got {t_p.shape}, {g_p.shape}")
+            q_p = R_to_quat_wxyz(g_p[:, :3, :3])[:, [1, 2, 3, 0]]
+            rec.send_columns("world/plan", indexes=[rr.TimeColumn("sim_time", duration=t_p)],
+                             columns=rr.Transform3D.columns(translation=g_p[:, :3, 3], quaternion=q_p))
+            rec.log("world/plan/axes", rr.Arrows3D(vectors=BODY_AXES_LENGTH * np.eye(3), colors=_RGB[:3],
+                                                    radii=0.0012), static=True)
         if log.wind is not None:  # the air the vehicle felt: an arrow at the vehicle, and its components
             rec.send_columns("world/wind", indexes=times,
                              columns=rr.Arrows3D.columns(vectors=WIND_ARROW_SCALE * log.wind, origins=log.position))

@@ -143,9 +143,11 @@ def run(args: argparse.Namespace) -> int:
     log = quad_sim.fly(ref, quad, controller, disturbance=disturbance)
     fly_s = time.perf_counter() - t1
     reached = waypoints_reached(log.position, plan.goals)
+    t_plan, g_plan = plan.planned_poses(dt=0.01)
+    att = np.degrees(log.planned_vs_flown_attitude(t_plan + float(ref.t[0]), g_plan[:, :3, :3]))
     rrd = None
     if not args.no_rrd:
-        rrd = str(log.to_rerun(args.rrd, waypoints=plan.goals[:, :3, 3]))
+        rrd = str(log.to_rerun(args.rrd, waypoints=plan.goals[:, :3, 3], plan=(t_plan + float(ref.t[0]), g_plan)))
     summary = {
         "waypoints": course.K,
         "waypoints_reached": reached,
@@ -165,6 +167,8 @@ def run(args: argparse.Namespace) -> int:
         "agility": args.agility,
         "mean_speed": float(np.mean(np.linalg.norm(log.velocity, axis=1))),
         "max_speed": float(np.linalg.norm(log.velocity, axis=1).max()),
+        "attitude_error_deg": float(att.mean()),
+        "attitude_error_max_deg": float(att.max()),
         "refine": refine,
         "replan": args.replan,
         "seed": args.seed,
@@ -188,6 +192,8 @@ def _print_table(s: dict) -> None:
     rows = [
         ("waypoints reached", f"{s['waypoints_reached']} / {s['waypoints']}"),
         ("tracking error RMS / max", f"{1e3 * s['rms_tracking_error']:.1f} mm / {1e3 * s['max_tracking_error']:.1f} mm"),
+        ("planned-vs-flown attitude", f"{s['attitude_error_deg']:.2f} deg mean / {s['attitude_error_max_deg']:.2f} deg max"),
+        ("speed mean / max", f"{s['mean_speed']:.2f} m/s / {s['max_speed']:.2f} m/s"),
         ("course time", f"{s['total_time']:.2f} s ({s['segments']} segments)"),
         ("planning time per segment", f"{s['plan_ms_per_segment']:.1f} ms"),
         ("plan terminal error (max)", f"{s['plan_terminal_error_max']:.2e} m"),

@@ -74,6 +74,23 @@ class CoursePlan:
 
         return FlatReference.concatenate([reference_from_twist(s.poly, s.g0, dt) for s in self.segments])
 
+    def planned_poses(self, dt: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+        """The planned SE(3) motion on the grid of :meth:`reference` (segments laid end to end):
+        ``(t (M,) [s] from 0, g (M, 4, 4) world poses)``."""
+        import math
+
+        ts, gs, t0 = [], [], 0.0
+        for i, s in enumerate(self.segments):
+            T = float(s.poly.T)
+            n = max(1, math.ceil(T / dt - 1e-9))
+            g = s.g0 @ s.poly.poses(n).detach().cpu().numpy().astype(float)
+            t = t0 + np.linspace(0.0, T, n + 1)
+            start = 1 if i else 0
+            ts.append(t[start:])
+            gs.append(g[start:])
+            t0 += T
+        return np.concatenate(ts), np.concatenate(gs)
+
     def terminal_errors(self) -> np.ndarray:
         """(K,) distance [m] between each waypoint's last segment end and its goal."""
         out = {}

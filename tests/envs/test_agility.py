@@ -35,3 +35,26 @@ def test_env_agility_scales_the_segments():
         assert term and info["is_success"]
         times[a] = info["segment_time"]
     assert times[2.0] == pytest.approx(times[1.0] / 2, rel=0.05)
+
+
+def test_planned_vs_flown_attitude_and_the_planned_frame_in_the_replay(tmp_path, capsys):
+    from rerun.chunk import RrdReader
+
+    res = _fly(capsys)
+    assert 0 < res["attitude_error_deg"] <= res["attitude_error_max_deg"] < 5.0
+    assert main(["fly", "--waypoints", "1", "--rrd", str(tmp_path / "f.rrd")]) == 0
+    ents = {c.entity_path for c in RrdReader(str(tmp_path / "f.rrd")).stream().to_chunks()}
+    assert {"/world/plan", "/world/plan/axes", "/world/quad/axes"} <= ents
+
+
+def test_attitude_error_is_the_angle_to_the_interpolated_plan():
+    import quad_sim
+    from quad_sim.reference import figure_eight
+    from quad_sim.so3np import exp
+
+    log = quad_sim.fly(figure_eight(T=2.0))
+    np.testing.assert_allclose(log.planned_vs_flown_attitude(log.t, log.rotation), 0.0, atol=1e-7)
+    off = exp(np.array([0.0, 0.0, 0.1]))
+    np.testing.assert_allclose(log.planned_vs_flown_attitude(log.t[::5], log.rotation[::5] @ off), 0.1, atol=2e-3)
+    with pytest.raises(ValueError, match="t_plan"):
+        log.planned_vs_flown_attitude(log.t[:1], log.rotation[:1])
