@@ -39,7 +39,16 @@
 
   <visual>
     <global offwidth="800" offheight="600"/>
+    <headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5"/>
   </visual>
+
+  <asset>
+    <!-- the floor: 0.5 m squares with darker edges, so a frame shows scale -->
+    <texture name="floor_grid" type="2d" builtin="checker" rgb1="0.82 0.82 0.82" rgb2="0.74 0.74 0.74"
+             mark="edge" markrgb="0.55 0.55 0.55" width="256" height="256"/>
+    <material name="floor_grid" texture="floor_grid" texrepeat="1 1" texuniform="true" reflectance="0"/>
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.62 0.72 0.85" rgb2="0.95 0.96 0.98" width="64" height="64"/>
+  </asset>
 
   <default>
     <default class="visual">
@@ -48,8 +57,8 @@
   </default>
 
   <worldbody>
-    <light pos="0 0 4" dir="0 0 -1" directional="true"/>
-    <geom name="floor" type="plane" size="20 20 0.05" rgba="0.8 0.8 0.8 1" friction="1 0.005 0.0001"/>
+    <light pos="0 0 4" dir="0 0 -1" directional="true" castshadow="false"/>
+    <geom name="floor" type="plane" size="20 20 0.05" material="floor_grid" friction="1 0.005 0.0001"/>
 
     <body name="cf" pos="0 0 1">
       <freejoint name="cf_root"/>

@@ -503,9 +503,12 @@ class Simulator:
         )
 
     # --- rendering -----------------------------------------------------------------------------
-    def render(self, width: int = 320, height: int = 240, camera: "str | int | mujoco.MjvCamera" = -1) -> np.ndarray:
+    def render(self, width: int = 320, height: int = 240, camera: "str | int | mujoco.MjvCamera" = -1, *,
+               markers=None, path=None) -> np.ndarray:
         """(height, width, 3) uint8 image of the current state (MuJoCo's offscreen renderer); ``camera``
-        a model camera (name or id, -1 the free camera) or an ``mujoco.MjvCamera``.
+        a model camera (name or id, -1 the free camera) or an ``mujoco.MjvCamera``. ``markers``
+        (P, 3) world points drawn as orange spheres (e.g. waypoints), ``path`` (M, 3) a world
+        polyline drawn as a thin blue tube (e.g. the current plan).
 
         Needs a GL context: set ``MUJOCO_GL=egl`` (or ``osmesa``) before mujoco is first imported on
         a machine without a display. Raises ``RuntimeError`` naming the cause when none can be made.
@@ -520,6 +523,25 @@ class Simulator:
                 raise RuntimeError(f"MuJoCo cannot render here ({type(exc).__name__}: {exc}); set MUJOCO_GL=egl "
                                    "or MUJOCO_GL=osmesa before importing mujoco") from exc
         self._renderer.update_scene(self.data, camera=camera)
+        scn = self._renderer.scene
+        eye = np.eye(3).reshape(-1)
+        for p in ([] if markers is None else np.asarray(markers, dtype=float).reshape(-1, 3)):
+            if scn.ngeom >= scn.maxgeom:
+                break
+            mujoco.mjv_initGeom(scn.geoms[scn.ngeom], mujoco.mjtGeom.mjGEOM_SPHERE, np.array([0.025, 0.0, 0.0]), p,
+                                eye, np.array([1.0, 0.55, 0.0, 0.9], dtype=np.float32))
+            scn.ngeom += 1
+        if path is not None:
+            pts = np.asarray(path, dtype=float).reshape(-1, 3)
+            pts = pts[np.unique(np.linspace(0, len(pts) - 1, min(len(pts), 200)).astype(int))]
+            for a, b in zip(pts[:-1], pts[1:]):
+                if scn.ngeom >= scn.maxgeom:
+                    break
+                g = scn.geoms[scn.ngeom]
+                mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), eye,
+                                    np.array([0.1, 0.35, 0.95, 0.9], dtype=np.float32))
+                mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_CAPSULE, 0.004, a, b)
+                scn.ngeom += 1
         return self._renderer.render()
 
     def close(self) -> None:

@@ -444,9 +444,14 @@ class SE3WaypointsEnv(gym.Env):
 
             cam = mujoco.MjvCamera()
             cam.lookat[:] = self.sim.state().position
-            cam.distance, cam.azimuth, cam.elevation = 1.2, 135.0, -25.0
+            cam.distance, cam.azimuth, cam.elevation = 1.6, 135.0, -30.0
             w, h = self.cfg.render_size
-            return self.sim.render(w, h, camera=cam)
+            path = None
+            if self._target < self.course.K and not self.sim.crashed:  # the plan about to be flown
+                with torch.no_grad():
+                    poly = self.units.poly_from_planning(self._proposal.plan()[0])
+                    path = (self._pose() @ poly.poses(64).numpy())[:, :3, 3]
+            return self.sim.render(w, h, camera=cam, markers=self.course.positions[self._target:], path=path)
         if self.render_mode == "rerun":
             if self.course is None:
                 raise RuntimeError("SE3WaypointsEnv.render() before reset()")

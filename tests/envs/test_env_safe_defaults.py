@@ -209,3 +209,22 @@ def test_turbulence_and_randomization_follow_the_reset_seed(tiny):
     assert draws[0] == draws[1] != draws[2]
     with pytest.raises(ValueError, match="physics must be one of"):
         WaypointsConfig(physics="stormy")
+
+
+def test_rgb_frames_show_the_course_and_the_plan(tiny):
+    """A frame shows the waypoints (orange spheres), the plan about to be flown (a blue tube) and a
+    floor with a scale grid; skipped where MuJoCo can make no GL context."""
+    env = SE3WaypointsEnv(generator=tiny, n_waypoints=3, render_mode="rgb_array", render_size=(240, 180))
+    env.reset(seed=1)
+    try:
+        img = env.render().astype(int)
+    except RuntimeError as exc:
+        pytest.skip(f"no GL context for MuJoCo here: {exc}")
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    orange = (r > 180) & (g > 70) & (g < 190) & (b < 90)
+    blue = (b > 150) & (r < 120)
+    assert orange.sum() > 20 and blue.sum() > 10
+    floor = img[img.shape[0] // 2:, :, 0]
+    assert len(np.unique(floor // 8)) > 3  # the checker: more than one shade of grey
+    bare = env.sim.render(240, 180)  # the same scene without the course
+    assert not np.array_equal(bare, img.astype(np.uint8))
