@@ -8,6 +8,7 @@ from quad_sim._gl import choose_headless_gl as _choose_headless_gl
 _choose_headless_gl()  # before mujoco is first imported: offscreen rendering works headless
 
 # ruff: noqa: E402  (the imports below load mujoco, so they follow the GL choice)
+from quad_sim.batch import BatchSimulator
 from quad_sim.controller import ControllerConfig, GeometricController, attitude_error
 from quad_sim.flatness import FlatState, attitude_from_force, flat_to_state, reference_from_twist
 from quad_sim.flight import Disturbance, SimState, Simulator, fly
@@ -18,7 +19,7 @@ from quad_sim.presets import PRESETS, controller_config, preset
 from quad_sim.reference import FlatReference
 
 __all__ = [
-    "Aero", "Gusts", "PRESETS", "Randomization", "Turbulence", "Wind", "controller_config", "preset",
+    "Aero", "BatchSimulator", "Gusts", "PRESETS", "Randomization", "Turbulence", "Wind", "controller_config", "preset",
     "ControllerConfig", "Disturbance", "FlatReference", "FlatState", "FlightLog", "GeometricController",
     "QuadParams", "Quadrotor", "SimState", "Simulator", "attitude_error", "attitude_from_force", "flat_to_state", "fly",
     "reference_from_twist",

@@ -180,6 +180,65 @@ class GeometricController:
             w_des = rotor_speed + self._lead * (w_des - rotor_speed)
         return np.minimum(np.maximum(w_des, self._w_min), self._w_max)
 
+    # --- many vehicles at once ------------------------------------------------------------------
+    def control_batch(self, x, v, R, omega, x_d, v_d, a_d, yaw_d, omega_d, omega_dot_d, dt: float = 0.0,
+                      integral: np.ndarray | None = None):
+        """:meth:`control` for N vehicles of these parameters at once (each row one vehicle; parity
+        with :meth:`control` is tested). ``integral`` (N, 3) is the vehicles' integrated position
+        errors, updated in place (None: no integral action).
+
+        Returns:
+            (thrusts (N, 4), saturated (N,), f (N,), M (N, 3), R_d (N, 3, 3), e_R (N, 3), e_omega (N, 3)).
+        """
+        c = self.config
+        e_x = x - x_d
+        fb = self.k_x * e_x + self.k_v * (v - v_d)
+        if self._integral_on and integral is not None:
+            np.clip(integral + dt * e_x, -c.integral_limit, c.integral_limit, out=integral)
+            fb = fb + self.k_i * integral
+        n_fb = np.sqrt(np.einsum("ni,ni->n", fb, fb))
+        big = n_fb > self._fb_max
+        if big.any():
+            fb[big] *= (self._fb_max / n_fb[big])[:, None]
+        F = self.m * a_d - fb
+        F[:, 2] += self.m * self.g
+        if c.drag_compensation is not None:
+            from quad_sim.physics import aero_wrench_batch
+
+            n = len(F)
+            F_b, _ = aero_wrench_batch(c.drag_compensation, R, v_d, np.zeros((n, 3)), np.zeros((n, 3)),
+                                       np.tile(self._w_hover, (n, 1)), self._rotor_xy)
+            F -= np.einsum("nij,nj->ni", R, F_b)
+        F[:, 2] = np.maximum(F[:, 2], self._fz_min)
+        fh, lim = np.hypot(F[:, 0], F[:, 1]), self._tan_tilt * F[:, 2]
+        over = fh > lim
+        if over.any():
+            F[over, :2] *= (lim[over] / fh[over])[:, None]
+        R_d = attitude_from_force(F, yaw_d)
+        f = np.einsum("ni,ni->n", F, R[:, :, 2])
+        RtRd = np.swapaxes(R, -1, -2) @ R_d
+        e_R = vee(np.swapaxes(RtRd, -1, -2))
+        w_d = np.einsum("nij,nj->ni", RtRd, omega_d)
+        e_w = omega - w_d
+        J = np.diag(self.J)
+        Jw = J * omega
+        M = (-self.k_R * e_R - self.k_omega * e_w + cross(omega, Jw)
+             - J * (cross(omega, w_d) - np.einsum("nij,nj->ni", RtRd, omega_dot_d)))
+        u = np.concatenate((f[:, None], M), 1) @ self._mixer_inv.T
+        sat = (u.min(1) < self.u_min) | (u.max(1) > self.u_max)
+        for i in np.nonzero(sat)[0]:  # the rare saturated vehicles: the scalar allocation's priorities
+            u[i], _ = self.allocate(float(f[i]), M[i])
+            w = self._mixer @ u[i]
+            f[i], M[i] = w[0], w[1:]
+        return u, sat, f, M, R_d, e_R, e_w
+
+    def rotor_commands_batch(self, thrusts: np.ndarray, rotor_speed: np.ndarray) -> np.ndarray:
+        """:meth:`rotor_commands` for (N, 4) thrusts and measured speeds."""
+        w_des = np.sqrt(thrusts * self._inv_kf)
+        if self._lead is not None:
+            w_des = rotor_speed + self._lead * (w_des - rotor_speed)
+        return np.minimum(np.maximum(w_des, self._w_min), self._w_max)
+
     # --- one step ------------------------------------------------------------------------------
     def control(self, x, v, R, omega, x_d, v_d, a_d, yaw_d: float, omega_d, omega_dot_d, dt: float = 0.0):
         """One control step (``dt`` [s]: the control period, for the integral action).

@@ -38,6 +38,14 @@ MAX_DT_CONTROL = 0.002
 TAKEOFF_HEIGHT = 0.05
 
 
+def _log_arrays(K: int) -> dict[str, np.ndarray]:
+    """The per-sample arrays of a flight log (K samples), zeroed."""
+    return {name: np.zeros((K,) + shape) for name, shape in (
+        ("position", (3,)), ("velocity", (3,)), ("quat_wxyz", (4,)), ("rotation", (3, 3)), ("body_rates", (3,)),
+        ("desired_rotation", (3, 3)), ("thrust", ()), ("moment", (3,)), ("rotor_thrust_cmd", (4,)),
+        ("rotor_speed", (4,)), ("rotor_speed_cmd", (4,)), ("e_R", (3,)), ("e_omega", (3,)))}
+
+
 def _tuple3(v, name: str) -> tuple[float, float, float]:
     a = np.broadcast_to(np.asarray(v, dtype=float), (3,))
     if not np.all(np.isfinite(a)):
@@ -306,60 +314,28 @@ class Simulator:
         times are the simulator clock, which advances by (K - 1) dt_control. The state after the
         flight is the log's last sample (its command is logged, not applied).
         """
-        if not isinstance(reference, FlatReference):
-            raise ValueError(f"reference must be a FlatReference, got {type(reference).__name__}")
-        if not self._ready:
-            raise RuntimeError("Simulator.fly() before reset()")
-        if self.crashed:
-            raise RuntimeError(f"the simulator crashed ({self.crash_reason}); reset() before flying again")
-        dt_control, controller = self.dt_control, self.controller
-        K = int(math.floor(reference.duration / dt_control + 1e-9)) + 1
-        if K < 2:
-            raise ValueError(f"reference lasts {reference.duration} s, shorter than one control period {dt_control} s")
-        ref = reference.resample(reference.t[0] + dt_control * np.arange(K))
-        t = self.time + dt_control * np.arange(K)
-        cp = controller.params
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ff = flat_to_state(ref.x_ddot, ref.x_dddot, ref.x_ddddot, ref.yaw, ref.yaw_dot, ref.yaw_ddot,
-                               cp.mass, cp.inertia)
-        bad = ~(np.isfinite(ff.omega_dot).all(-1) & np.isfinite(ff.R).all((-1, -2)))
-        if bad.any():
-            raise ValueError(f"reference is singular for the quadrotor at t = {ref.t[bad][0]:.4g} s "
-                             "(free fall, x_ddot = -g e3, or thrust axis along the heading)")
-        n_x, n_v, E_R, n_w = self._noise(K)
-        dist = self.disturbance
-        motor_n = self._rng.standard_normal((K, 4)) * dist.motor_noise if dist.motor_noise > 0 else None
-        wind = None
-        if self._wind is not None:  # a flight starts where the last ended: its first sample is that one's last
-            last = self._wind_last
-            wind = self._wind.sample(K) if last is None else np.vstack([last[None], self._wind.sample(K - 1)])
-            self._wind_last = wind[-1]
+        p = self._prepare(reference)
+        K, ref, ff = p.K, p.ref, p.ff
+        n_x, n_v, E_R, n_w, motor_n, wind = p.n_x, p.n_v, p.E_R, p.n_w, p.motor_n, p.wind
+        dt_control, controller, dist = self.dt_control, self.controller, self.disturbance
         aero, delay, history = self._aero, dist.latency_steps, self._history
         wind_log = np.zeros((K, 3)) if wind is not None else None
         aero_log = np.zeros((K, 3)) if aero is not None else None
         f_ext, tau_ext = np.asarray(dist.wind_force), np.asarray(dist.wind_torque)
         sim, data, model, sp = self.sim, self.data, self.model, self.sim.params
-        L = {name: np.zeros((K,) + shape) for name, shape in (
-            ("position", (3,)), ("velocity", (3,)), ("quat_wxyz", (4,)), ("rotation", (3, 3)), ("body_rates", (3,)),
-            ("desired_rotation", (3, 3)), ("thrust", ()), ("moment", (3,)), ("rotor_thrust_cmd", (4,)),
-            ("rotor_speed", (4,)), ("rotor_speed_cmd", (4,)), ("e_R", (3,)), ("e_omega", (3,)))}
+        L = _log_arrays(K)
         saturated = np.zeros(K, dtype=bool)
         a, b = sim.qpos_adr, sim.qvel_adr
         pos_v, quat_v = data.qpos[a : a + 3], data.qpos[a + 3 : a + 7]
         vel_v, rate_v = data.qvel[b : b + 3], data.qvel[b + 3 : b + 6]
-        act = sim.actuator_ids
-        act_slice = slice(int(act[0]), int(act[0]) + 4) if np.all(np.diff(act) == 1) else act
+        act_slice = self._act_slice
         alpha = math.exp(-sim.timestep / (sp.tau_motor * self.draw["motor_tau"]))
         k_f, n_sub, w = sp.k_f * self.draw["thrust"], self.n_sub, self._w
         rotor_xy, body = np.asarray(sp.rotor_xy), sim.body_id
         R9 = np.zeros(9)
         x_r, v_r, a_r, yaw_r, w_r, wd_r = ref.x, ref.x_dot, ref.x_ddot, ref.yaw.tolist(), ff.omega, ff.omega_dot
         airborne, z_takeoff = self._airborne, self._z_takeoff
-        Wn = mujoco.mjtWarning
-        # MuJoCo's own checks are the cheap NaN test: a NaN/huge qpos, qvel or qacc makes it warn and
-        # reset the state to qpos0; a NaN ctrl makes it warn and apply 0. Either ends the flight here.
-        unstable = [data.warning[i] for i in (Wn.mjWARN_BADQPOS, Wn.mjWARN_BADQVEL, Wn.mjWARN_BADQACC)]
-        bad_ctrl = data.warning[Wn.mjWARN_BADCTRL]
+        unstable, bad_ctrl = self._warnings()
         crash_reason, n_done, k = None, K, 0
         for k in range(K):
             if bad_ctrl.number:
@@ -395,15 +371,7 @@ class Simulator:
             L["desired_rotation"][k], L["thrust"][k], L["moment"][k] = R_d, f, M
             L["rotor_thrust_cmd"][k], L["rotor_speed_cmd"][k], L["e_R"][k], L["e_omega"][k] = thrusts, w_cmd, e_R, e_w
             saturated[k] = sat
-            # crash checks on the state of sample k (its command is logged, never applied)
-            if data.ncon and airborne:
-                crash_reason = "ground contact"
-            elif pos_v[2] < -self.floor_margin:
-                crash_reason = "below the floor"
-            else:
-                err = math.dist(pos_v, x_r[k])
-                if err > self.divergence_bound:
-                    crash_reason = f"divergence: position error {err:.3g} m > {self.divergence_bound} m"
+            crash_reason = self._crash_check(pos_v, x_r[k], airborne)
             airborne = airborne or pos_v[2] > z_takeoff
             if crash_reason is not None:
                 n_done = k + 1
@@ -416,8 +384,75 @@ class Simulator:
                 data.ctrl[act_slice] = k_f * w_act * w_act
                 mujoco.mj_step(model, data)
 
+        self._w, self._airborne = w, airborne
+        return self._finish(p, L, saturated, n_done, k, crash_reason, wind_log, aero_log)
+
+    # --- the pieces every flight loop shares (this one and quad_sim.batch) ----------------------
+    @property
+    def _act_slice(self):
+        act = self.sim.actuator_ids
+        return slice(int(act[0]), int(act[0]) + 4) if np.all(np.diff(act) == 1) else act
+
+    def _warnings(self):
+        """MuJoCo's own checks are the cheap NaN test: a NaN/huge qpos, qvel or qacc makes it warn
+        and reset the state to qpos0; a NaN ctrl makes it warn and apply 0. Either ends the flight."""
+        Wn, data = mujoco.mjtWarning, self.data
+        return [data.warning[i] for i in (Wn.mjWARN_BADQPOS, Wn.mjWARN_BADQVEL, Wn.mjWARN_BADQACC)], \
+            data.warning[Wn.mjWARN_BADCTRL]
+
+    def _crash_check(self, pos, x_ref, airborne: bool) -> str | None:
+        """The crash reason of the state of one sample (its command is logged, never applied), or None."""
+        if self.data.ncon and airborne:
+            return "ground contact"
+        if pos[2] < -self.floor_margin:
+            return "below the floor"
+        err = math.dist(pos, x_ref)
+        if err > self.divergence_bound:
+            return f"divergence: position error {err:.3g} m > {self.divergence_bound} m"
+        return None
+
+    def _prepare(self, reference: FlatReference):
+        """Checks, the reference on the control grid with its flatness feed-forward, and this
+        flight's random draws (sensor noise, motor noise, wind), in a fixed order."""
+        from types import SimpleNamespace
+
+        if not isinstance(reference, FlatReference):
+            raise ValueError(f"reference must be a FlatReference, got {type(reference).__name__}")
+        if not self._ready:
+            raise RuntimeError("Simulator.fly() before reset()")
+        if self.crashed:
+            raise RuntimeError(f"the simulator crashed ({self.crash_reason}); reset() before flying again")
+        dt_control, controller = self.dt_control, self.controller
+        K = int(math.floor(reference.duration / dt_control + 1e-9)) + 1
+        if K < 2:
+            raise ValueError(f"reference lasts {reference.duration} s, shorter than one control period {dt_control} s")
+        ref = reference.resample(reference.t[0] + dt_control * np.arange(K))
+        t = self.time + dt_control * np.arange(K)
+        cp = controller.params
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ff = flat_to_state(ref.x_ddot, ref.x_dddot, ref.x_ddddot, ref.yaw, ref.yaw_dot, ref.yaw_ddot,
+                               cp.mass, cp.inertia)
+        bad = ~(np.isfinite(ff.omega_dot).all(-1) & np.isfinite(ff.R).all((-1, -2)))
+        if bad.any():
+            raise ValueError(f"reference is singular for the quadrotor at t = {ref.t[bad][0]:.4g} s "
+                             "(free fall, x_ddot = -g e3, or thrust axis along the heading)")
+        n_x, n_v, E_R, n_w = self._noise(K)
+        dist = self.disturbance
+        motor_n = self._rng.standard_normal((K, 4)) * dist.motor_noise if dist.motor_noise > 0 else None
+        wind = None
+        if self._wind is not None:  # a flight starts where the last ended: its first sample is that one's last
+            last = self._wind_last
+            wind = self._wind.sample(K) if last is None else np.vstack([last[None], self._wind.sample(K - 1)])
+            self._wind_last = wind[-1]
+        return SimpleNamespace(K=K, ref=ref, t=t, ff=ff, n_x=n_x, n_v=n_v, E_R=E_R, n_w=n_w, motor_n=motor_n,
+                               wind=wind)
+
+    def _finish(self, p, L, saturated, n_done: int, k: int, crash_reason, wind_log, aero_log) -> FlightLog:
+        """Close a flight of ``_prepare``'s ``p`` after sample ``k``: the simulator's clock and crash
+        state, and the log of the first ``n_done`` samples."""
+        sim, sp, t, ref = self.sim, self.sim.params, p.t, p.ref
         crashed = crash_reason is not None
-        self._w, self._airborne, self.crash_reason = w, airborne, crash_reason
+        self.crash_reason = crash_reason
         self.time = float(t[k])
         keep = slice(0, n_done)
         return FlightLog(
@@ -426,9 +461,10 @@ class Simulator:
             **{name: arr[keep] for name, arr in L.items()},
             crashed=crashed, crash_reason=crash_reason, crash_time=float(t[k]) if crashed else None,
             wind=None if wind_log is None else wind_log[keep], aero_force=None if aero_log is None else aero_log[keep],
-            dt_control=dt_control,
-            meta={"model": sim.source, "disturbance": asdict(self.disturbance), "controller": asdict(controller.config),
-                  "physics_timestep": sim.timestep, "rotor_xy": sp.rotor_xy},
+            dt_control=self.dt_control,
+            meta={"model": sim.source, "disturbance": asdict(self.disturbance),
+                  "controller": asdict(self.controller.config), "physics_timestep": sim.timestep,
+                  "rotor_xy": sp.rotor_xy},
         )
 
     def open_loop(self, rotor_speed_cmd) -> dict[str, np.ndarray]:

@@ -34,7 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm, solve_continuous_lyapunov
 
-__all__ = ["Aero", "Gusts", "Randomization", "Turbulence", "Wind", "WindProcess", "aero_wrench", "dryden_psd"]
+__all__ = ["Aero", "Gusts", "Randomization", "Turbulence", "Wind", "WindProcess", "aero_wrench", "aero_wrench_batch",
+           "dryden_psd"]
 
 
 def _triple(v, name: str, *, positive: bool = False) -> tuple[float, float, float]:
@@ -94,6 +95,28 @@ def aero_wrench(aero: Aero, R: np.ndarray, v_world: np.ndarray, omega_body: np.n
     F_i[:, 2] += aero.k_h * (v_i[:, 0] ** 2 + v_i[:, 1] ** 2)
     F = F_i.sum(0) - np.asarray(aero.c_D) * np.linalg.norm(v_b) * v_b
     M = np.cross(r, F_i).sum(0)
+    return F, M
+
+
+def aero_wrench_batch(aero, R, v_world, omega_body, wind_world, rotor_speeds, rotor_xy):
+    """:func:`aero_wrench` for N vehicles: R (N, 3, 3), v_world, omega_body, wind_world (N, 3),
+    rotor_speeds (N, 4); ``aero`` one :class:`Aero` or a sequence of N. Returns (N, 3), (N, 3)."""
+    aeros = [aero] * len(R) if isinstance(aero, Aero) else list(aero)
+    k_d = np.array([a.k_d for a in aeros])[:, None]
+    k_z = np.array([a.k_z for a in aeros])[:, None]
+    k_h = np.array([a.k_h for a in aeros])[:, None]
+    c_D = np.array([a.c_D for a in aeros])
+    v_b = np.einsum("nji,nj->ni", R, np.asarray(v_world, dtype=float) - np.asarray(wind_world, dtype=float))
+    r = np.zeros((4, 3))
+    r[:, :2] = rotor_xy
+    om = np.asarray(omega_body, dtype=float)
+    v_i = v_b[:, None, :] + np.cross(om[:, None, :], r[None])  # (N, 4, 3)
+    W = np.abs(np.asarray(rotor_speeds, dtype=float))[..., None]
+    F_i = np.empty_like(v_i)
+    F_i[..., :2] = -W * v_i[..., :2] * k_d[:, :, None]
+    F_i[..., 2] = -W[..., 0] * v_i[..., 2] * k_z + k_h * (v_i[..., 0] ** 2 + v_i[..., 1] ** 2)
+    F = F_i.sum(1) - c_D * np.linalg.norm(v_b, axis=1, keepdims=True) * v_b
+    M = np.cross(r[None], F_i).sum(1)
     return F, M
 
 

@@ -53,6 +53,8 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
                         help="physics presets of the per-preset table, comma- or space-separated ('none': skip it)")
     parser.add_argument("--seeds", type=int, default=3, help="seeds (turbulence, noise, parameters) per preset case")
     parser.add_argument("--courses", type=int, default=3, help="random 4-waypoint courses per preset (0: none)")
+    parser.add_argument("--batch", type=int, default=64,
+                        help="vehicles of the BatchSimulator timing (the figure-eight each; 0: skip)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -101,6 +103,16 @@ def run(args: argparse.Namespace) -> int:
           f"1-min load average {os.getloadavg()[0]:.1f} at the end); "
           "settle = time until the position error stays within 1 cm (after the step for `step`).\n\n"
           + table + "\n\n" + "\n".join(f"- `{k}`: {v['description']}" for k, v in results.items()))
+    if args.batch < 0:
+        raise ValueError(f"--batch must be >= 0, got {args.batch}")
+    if args.batch:
+        bt = batch_timing(quad, args.batch, results["figure_eight"]["real_time_factor"], args)
+        payload["batch"] = bt
+        md += (f"\n\n## Batched simulator\n\n`quad_sim.BatchSimulator`, {bt['n']} vehicles flying the figure-eight "
+               f"({bt['sim_s']:.1f} s each) in lock-step, ideal physics, same process: "
+               f"{bt['vehicle_s_per_wall_s']:.0f} simulated vehicle-seconds per wall second against "
+               f"{bt['single_real_time_factor']:.0f} for the single-vehicle loop above ({bt['ratio_to_single']:.1f}x); "
+               f"the same flights (max position difference to single simulators {bt['parity_max_position_diff']:.1e} m).")
     presets = [] if args.physics == ["none"] else _names(args.physics)
     if presets:
         per, ptable = preset_table(quad, presets, args)
@@ -114,6 +126,32 @@ def run(args: argparse.Namespace) -> int:
     print(table)
     write_results(args.out, "flight", payload, md)
     return 0
+
+
+def batch_timing(quad, n: int, single_rtf: float, args) -> dict:
+    """Time ``n`` vehicles of the figure-eight in one ``BatchSimulator`` (best of ``--repeats``) and
+    check two of them against single simulators."""
+    from quad_sim import Simulator
+    from quad_sim import reference as refs
+    from quad_sim.batch import BatchSimulator
+
+    ref = refs.figure_eight(T=12.0 if args.duration is None else min(12.0, args.duration))
+    best, logs = np.inf, None
+    for _ in range(args.repeats):
+        b = BatchSimulator(n, quad)
+        for i in range(n):
+            b.reset_to_reference(i, ref)
+        t0 = time.perf_counter()
+        logs = b.fly([ref] * n)
+        best = min(best, time.perf_counter() - t0)
+    sim = Simulator(quad)
+    sim.reset_to_reference(ref)
+    single = sim.fly(ref)
+    diff = max(float(np.abs(lg.position - single.position).max()) for lg in logs[:2])
+    rate = n * ref.duration / best
+    return {"n": n, "sim_s": ref.duration, "wall_s": best, "vehicle_s_per_wall_s": rate,
+            "single_real_time_factor": single_rtf, "ratio_to_single": rate / single_rtf,
+            "parity_max_position_diff": diff}
 
 
 def _names(tokens) -> list[str]:

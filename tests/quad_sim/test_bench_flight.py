@@ -2,6 +2,8 @@
 import argparse
 import json
 
+import pytest
+
 from se3gym.bench import flight
 
 
@@ -9,7 +11,7 @@ def test_flight_runner_tiny(tmp_path, capsys):
     p = argparse.ArgumentParser()
     flight.build_parser(p)
     args = p.parse_args(["--out", str(tmp_path), "--duration", "0.2", "--repeats", "1", "--physics", "ideal,realistic",
-                         "--seeds", "2", "--courses", "0"])
+                         "--seeds", "2", "--courses", "0", "--batch", "3"])
     assert flight.run(args) == 0
     data = json.loads((tmp_path / "flight.json").read_text())
     assert set(data["results"]) == {"hover", "step", "figure_eight", "fast_circle", "figure_eight_disturbed"}
@@ -31,3 +33,7 @@ def test_flight_runner_tiny(tmp_path, capsys):
     # the realistic world costs tracking: drag, turbulence, noise, latency and parameter errors
     assert per["realistic"]["pd"]["figure_eight"]["rms_position_error"] > 10 * per["ideal"]["pd"]["figure_eight"]["rms_position_error"]
     assert "## Per physics preset" in md and "| realistic | preset | fast_circle |" in md
+    bt = data["batch"]
+    assert bt["n"] == 3 and bt["parity_max_position_diff"] < 1e-9 and bt["vehicle_s_per_wall_s"] > 0
+    assert bt["ratio_to_single"] == pytest.approx(bt["vehicle_s_per_wall_s"] / bt["single_real_time_factor"])
+    assert "## Batched simulator" in md

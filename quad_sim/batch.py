@@ -1,0 +1,329 @@
+"""``BatchSimulator``: N vehicles flown in lock-step with one vectorised controller.
+
+Each vehicle is a :class:`~quad_sim.Simulator` of its own (its MuJoCo data, model copy where
+randomised, random generator, wind, latency buffer): resets, states, the per-flight preparation
+(reference on the control grid, flatness feed-forward, noise and wind draws) and the closing of a
+flight are those of the single simulator, not copies. What is batched is the step: the states of
+all flying vehicles are read, measured, controlled (:meth:`GeometricController.control_batch`,
+tested equal to the scalar law) and given their aerodynamic wrench at once, then each vehicle's
+motors and ``mj_step`` run. Vehicles whose reference ends (references may differ in length) or that
+crash drop out of the step; the others go on. So N vehicles give the same flights as N single
+simulators with the same seeds (tested to ~1e-12), at a fraction of the per-vehicle Python cost.
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import mujoco
+import numpy as np
+
+from quad_sim.controller import ControllerConfig, GeometricController
+from quad_sim.flight import MAX_DT_CONTROL, Disturbance, FlightLog, Simulator, _log_arrays
+from quad_sim.model import Quadrotor
+from quad_sim.physics import aero_wrench_batch
+from quad_sim.reference import FlatReference
+from quad_sim.so3np import quat_wxyz_to_R
+
+__all__ = ["BatchSimulator"]
+
+
+class BatchSimulator:
+    """N vehicles of one model, one controller law, one disturbance setting (drawn per vehicle).
+
+    Args:
+        n: number of vehicles.
+        quad: the vehicle model (default ``Quadrotor.crazyflie()``).
+        controller_config: the gains every vehicle is flown with (default ``ControllerConfig()``).
+        disturbance: the world of every vehicle (its draws are per vehicle, from the generator each
+            is reset with).
+        dt_control, divergence_bound, floor_margin: as :class:`~quad_sim.Simulator`'s.
+    """
+
+    def __init__(self, n: int, quad: Quadrotor | None = None, *, controller_config: ControllerConfig | None = None,
+                 disturbance: Disturbance | None = None, dt_control: float = MAX_DT_CONTROL,
+                 divergence_bound: float = 1.0, floor_margin: float = 0.05) -> None:
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"n must be an int >= 1, got {n!r}")
+        quad = Quadrotor.crazyflie() if quad is None else quad
+        cfg = ControllerConfig() if controller_config is None else controller_config
+        self.quad, self.n = quad, n
+        self.controller = GeometricController(quad.params, cfg)  # the batched law (shared parameters)
+        self.sims = [Simulator(quad, GeometricController(quad.params, cfg), disturbance=disturbance,
+                               dt_control=dt_control, divergence_bound=divergence_bound, floor_margin=floor_margin)
+                     for _ in range(n)]
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int) -> Simulator:
+        return self.sims[i]
+
+    def reset(self, i: int, *args, **kwargs):
+        """``Simulator.reset`` of vehicle ``i``."""
+        return self.sims[i].reset(*args, **kwargs)
+
+    def reset_to_reference(self, i: int, reference: FlatReference, *, rng=None):
+        """``Simulator.reset_to_reference`` of vehicle ``i``."""
+        return self.sims[i].reset_to_reference(reference, rng=rng)
+
+    def fly(self, references: Sequence[FlatReference | None]) -> list[FlightLog | None]:
+        """Fly vehicle i along ``references[i]`` (None: it sits this flight out), all in lock-step;
+        returns each vehicle's log (None where it did not fly)."""
+        if len(references) != self.n:
+            raise ValueError(f"need {self.n} references (None to skip a vehicle), got {len(references)}")
+        idx = [i for i, r in enumerate(references) if r is not None]
+        sims = [self.sims[i] for i in idx]
+        preps = [s._prepare(references[i]) for s, i in zip(sims, idx)]
+        m = len(sims)
+        logs: list[FlightLog | None] = [None] * self.n
+        if m == 0:
+            return logs
+        c = self.controller
+        K = np.array([p.K for p in preps])
+        Km = int(K.max())
+        j_all = np.arange(m)
+
+        def stacked(get, shape):  # (m, Km, ...) of per-vehicle (K_j, ...) arrays, padded with zeros
+            out = np.zeros((m, Km) + shape)
+            for j, p in enumerate(preps):
+                a = get(p)
+                if a is not None:
+                    out[j, : p.K] = a
+            return out
+
+        X, V, Acc = stacked(lambda p: p.ref.x, (3,)), stacked(lambda p: p.ref.x_dot, (3,)), stacked(lambda p: p.ref.x_ddot, (3,))
+        YAW, OM, OMD = stacked(lambda p: p.ref.yaw, ()), stacked(lambda p: p.ff.omega, (3,)), stacked(lambda p: p.ff.omega_dot, (3,))
+        p0 = preps[0]
+        NX = stacked(lambda p: p.n_x, (3,)) if p0.n_x is not None else None
+        NV = stacked(lambda p: p.n_v, (3,)) if p0.n_v is not None else None
+        ER = stacked(lambda p: p.E_R, (3, 3)) if p0.E_R is not None else None
+        NW = stacked(lambda p: p.n_w, (3,)) if p0.n_w is not None else None
+        MN = stacked(lambda p: p.motor_n, (4,)) if p0.motor_n is not None else None
+        WIND = stacked(lambda p: p.wind, (3,)) if p0.wind is not None else None
+        LB = {name: np.zeros((m,) + a.shape) for name, a in _log_arrays(Km).items()}  # (m, Km, ...)
+        SAT = np.zeros((m, Km), dtype=bool)
+        has_aero = sims[0]._aero is not None
+        AERO = np.zeros((m, Km, 3)) if has_aero else None
+        aeros = [s._aero for s in sims]
+        dist = sims[0].disturbance
+        delay = dist.latency_steps
+        f_ext, tau_ext = np.asarray(dist.wind_force), np.asarray(dist.wind_torque)
+        dt = sims[0].dt_control
+        sp = sims[0].sim.params
+        rotor_xy = np.asarray(sp.rotor_xy)
+        alpha = np.array([math.exp(-s.sim.timestep / (sp.tau_motor * s.draw["motor_tau"])) for s in sims])[:, None]
+        k_f = np.array([sp.k_f * s.draw["thrust"] for s in sims])[:, None]
+        w = np.array([s._w for s in sims])
+        integral = np.array([s.controller.integral for s in sims])
+        airborne = np.array([s._airborne for s in sims])
+        z_takeoff = np.array([s._z_takeoff for s in sims])
+        floor = np.array([-s.floor_margin for s in sims])
+        bound = np.array([s.divergence_bound for s in sims])
+        models, datas = [s.sim.model for s in sims], [s.data for s in sims]
+        adr = [(s.sim.qpos_adr, s.sim.qvel_adr) for s in sims]
+        acts = [s._act_slice for s in sims]
+        bodies = [s.sim.body_id for s in sims]
+        warns = [s._warnings() for s in sims]
+        qpos, qvel = np.zeros((m, 7)), np.zeros((m, 6))
+        flying = np.ones(m, dtype=bool)
+        last_k = np.zeros(m, dtype=int)
+        n_done = K.copy()
+        reasons: list[str | None] = [None] * m
+        n_sub = sims[0].n_sub
+        for k in range(Km):
+            for j in np.nonzero(flying)[0]:  # MuJoCo's NaN checks (see Simulator._warnings)
+                unstable, bad_ctrl = warns[j]
+                if bad_ctrl.number:
+                    reasons[j], n_done[j], flying[j] = "non-finite rotor command", k, False
+                elif unstable[0].number or unstable[1].number or unstable[2].number:
+                    reasons[j] = "simulation unstable (MuJoCo reset the state on a NaN or huge value)"
+                    n_done[j], flying[j] = k, False
+            A = j_all[flying]
+            if A.size == 0:
+                break
+            for j in A:
+                a, b = adr[j]
+                qpos[j] = datas[j].qpos[a : a + 7]
+                qvel[j] = datas[j].qvel[b : b + 6]
+            pos, quat, vel, rate = qpos[A, :3], qpos[A, 3:], qvel[A, :3], qvel[A, 3:]
+            R = quat_wxyz_to_R(quat)
+            LB["position"][A, k], LB["velocity"][A, k], LB["quat_wxyz"][A, k] = pos, vel, quat
+            LB["rotation"][A, k], LB["body_rates"][A, k], LB["rotor_speed"][A, k] = R, rate, w[A]
+            x_m = pos if NX is None else pos + NX[A, k]
+            v_m = vel if NV is None else vel + NV[A, k]
+            R_m = R if ER is None else R @ ER[A, k]
+            w_m = rate if NW is None else rate + NW[A, k]
+            if delay:  # each vehicle acts on its measurement of `delay` control periods ago
+                x_m, v_m, R_m, w_m = x_m.copy(), v_m.copy(), R_m.copy(), w_m.copy()
+                for r, j in enumerate(A):
+                    hist = sims[j]._history
+                    hist.append((x_m[r].copy(), v_m[r].copy(), R_m[r].copy(), w_m[r].copy()))
+                    if len(hist) > delay + 1:
+                        del hist[0]
+                    x_m[r], v_m[r], R_m[r], w_m[r] = hist[0]
+            x_r = X[A, k]
+            integ = integral[A]
+            thrusts, sat, f, M, R_d, e_R, e_w = c.control_batch(x_m, v_m, R_m, w_m, x_r, V[A, k], Acc[A, k], YAW[A, k],
+                                                                 OM[A, k], OMD[A, k], dt, integral=integ)
+            integral[A] = integ
+            w_cmd = c.rotor_commands_batch(thrusts, w[A])
+            if has_aero:
+                air = WIND[A, k] if WIND is not None else np.zeros((A.size, 3))
+                F_b, M_b = aero_wrench_batch([aeros[j] for j in A], R, vel, rate, air, w[A], rotor_xy)
+                F_w, M_w = np.einsum("nij,nj->ni", R, F_b), np.einsum("nij,nj->ni", R, M_b)
+                AERO[A, k] = F_w
+                for r, j in enumerate(A):
+                    datas[j].xfrc_applied[bodies[j], :3] = f_ext + F_w[r]
+                    datas[j].xfrc_applied[bodies[j], 3:] = tau_ext + M_w[r]
+            LB["desired_rotation"][A, k], LB["thrust"][A, k], LB["moment"][A, k] = R_d, f, M
+            LB["rotor_thrust_cmd"][A, k], LB["rotor_speed_cmd"][A, k] = thrusts, w_cmd
+            LB["e_R"][A, k], LB["e_omega"][A, k] = e_R, e_w
+            SAT[A, k] = sat
+            # crash checks on the state of sample k (Simulator._crash_check, vectorised)
+            ncon = np.array([datas[j].ncon for j in A]) > 0
+            err = np.linalg.norm(pos - x_r, axis=1)
+            ground, below, far = ncon & airborne[A], pos[:, 2] < floor[A], err > bound[A]
+            airborne[A] |= pos[:, 2] > z_takeoff[A]
+            last_k[A] = k
+            for r in np.nonzero(ground | below | far)[0]:
+                j = A[r]
+                reasons[j] = ("ground contact" if ground[r] else "below the floor" if below[r] else
+                              f"divergence: position error {err[r]:.3g} m > {bound[j]} m")
+                n_done[j], flying[j] = k + 1, False
+            flying[A[K[A] - 1 == k]] = False
+            go = flying[A]
+            S, wc = A[go], w_cmd[go]
+            if S.size == 0:
+                continue
+            for _ in range(n_sub):
+                w[S] = wc + (w[S] - wc) * alpha[S]
+                w_act = w[S] if MN is None else np.maximum(w[S] + MN[S, k], 0.0)
+                ctrl = k_f[S] * w_act * w_act
+                for r, j in enumerate(S):
+                    datas[j].ctrl[acts[j]] = ctrl[r]
+                    mujoco.mj_step(models[j], datas[j])
+        for j, (s, i) in enumerate(zip(sims, idx)):
+            s._w, s._airborne = w[j].copy(), bool(airborne[j])
+            s.controller.integral = integral[j].copy()
+            Kj = int(K[j])
+            Lj = {name: arr[j, :Kj] for name, arr in LB.items()}
+            logs[i] = s._finish(preps[j], Lj, SAT[j, :Kj], int(n_done[j]), int(last_k[j]), reasons[j],
+                                None if WIND is None else WIND[j, :Kj], None if AERO is None else AERO[j, :Kj])
+        return logs
+        c = self.controller
+        K = np.array([p.K for p in preps])
+        L = [_log_arrays(int(k)) for k in K]
+        saturated = [np.zeros(int(k), dtype=bool) for k in K]
+        wind_log = [np.zeros((p.K, 3)) if p.wind is not None else None for p in preps]
+        has_aero = sims[0]._aero is not None
+        aero_log = [np.zeros((p.K, 3)) if has_aero else None for p in preps]
+        aeros = [s._aero for s in sims]
+        dist = sims[0].disturbance
+        delay = dist.latency_steps
+        f_ext, tau_ext = np.asarray(dist.wind_force), np.asarray(dist.wind_torque)
+        dt = sims[0].dt_control
+        sp = sims[0].sim.params
+        rotor_xy = np.asarray(sp.rotor_xy)
+        alpha = np.array([math.exp(-s.sim.timestep / (sp.tau_motor * s.draw["motor_tau"])) for s in sims])[:, None]
+        k_f = np.array([sp.k_f * s.draw["thrust"] for s in sims])[:, None]
+        w = np.array([s._w for s in sims])
+        integral = np.array([s.controller.integral for s in sims])
+        airborne = np.array([s._airborne for s in sims])
+        z_takeoff = np.array([s._z_takeoff for s in sims])
+        views = []
+        for s in sims:
+            a, b = s.sim.qpos_adr, s.sim.qvel_adr
+            views.append((s.data.qpos[a : a + 3], s.data.qpos[a + 3 : a + 7], s.data.qvel[b : b + 3],
+                          s.data.qvel[b + 3 : b + 6], s._act_slice) + tuple(s._warnings()))
+        flying = np.ones(m, dtype=bool)
+        last_k = np.zeros(m, dtype=int)
+        n_done = K.copy()
+        reasons: list[str | None] = [None] * m
+        n_sub = sims[0].n_sub
+        for k in range(int(K.max())):
+            act = []
+            for j in np.nonzero(flying)[0]:
+                unstable, bad_ctrl = views[j][5], views[j][6]
+                if bad_ctrl.number:
+                    reasons[j], n_done[j], flying[j] = "non-finite rotor command", k, False
+                elif unstable[0].number or unstable[1].number or unstable[2].number:
+                    reasons[j] = "simulation unstable (MuJoCo reset the state on a NaN or huge value)"
+                    n_done[j], flying[j] = k, False
+                else:
+                    act.append(j)
+            if not act:
+                break
+            A = np.array(act)
+            pos = np.array([views[j][0] for j in A])
+            quat = np.array([views[j][1] for j in A])
+            vel = np.array([views[j][2] for j in A])
+            rate = np.array([views[j][3] for j in A])
+            R = quat_wxyz_to_R(quat)
+            x_m, v_m, R_m, w_m = pos.copy(), vel.copy(), R.copy(), rate.copy()
+            for r, j in enumerate(A):
+                p, Lj = preps[j], L[j]
+                Lj["position"][k], Lj["velocity"][k], Lj["quat_wxyz"][k] = pos[r], vel[r], quat[r]
+                Lj["rotation"][k], Lj["body_rates"][k], Lj["rotor_speed"][k] = R[r], rate[r], w[j]
+                if p.n_x is not None:
+                    x_m[r] += p.n_x[k]
+                if p.n_v is not None:
+                    v_m[r] += p.n_v[k]
+                if p.E_R is not None:
+                    R_m[r] = R[r] @ p.E_R[k]
+                if p.n_w is not None:
+                    w_m[r] += p.n_w[k]
+                if delay:
+                    hist = sims[j]._history
+                    hist.append((x_m[r].copy(), v_m[r].copy(), R_m[r].copy(), w_m[r].copy()))
+                    if len(hist) > delay + 1:
+                        del hist[0]
+                    x_m[r], v_m[r], R_m[r], w_m[r] = hist[0]
+            ref_rows = [(p.ref.x[k], p.ref.x_dot[k], p.ref.x_ddot[k], p.ref.yaw[k], p.ff.omega[k], p.ff.omega_dot[k])
+                        for p in (preps[j] for j in A)]
+            x_r, v_r, a_r, yaw_r, om_r, omd_r = (np.array(col) for col in zip(*ref_rows))
+            integ = integral[A]
+            thrusts, sat, f, M, R_d, e_R, e_w = c.control_batch(x_m, v_m, R_m, w_m, x_r, v_r, a_r, yaw_r, om_r, omd_r,
+                                                                 dt, integral=integ)
+            integral[A] = integ
+            w_cmd = c.rotor_commands_batch(thrusts, w[A])
+            if has_aero:
+                air = np.array([preps[j].wind[k] if preps[j].wind is not None else np.zeros(3) for j in A])
+                F_b, M_b = aero_wrench_batch([aeros[j] for j in A], R, vel, rate, air, w[A], rotor_xy)
+                F_w, M_w = np.einsum("nij,nj->ni", R, F_b), np.einsum("nij,nj->ni", R, M_b)
+            step = []
+            for r, j in enumerate(A):
+                s, Lj = sims[j], L[j]
+                if has_aero:
+                    s.data.xfrc_applied[s.sim.body_id, :3] = f_ext + F_w[r]
+                    s.data.xfrc_applied[s.sim.body_id, 3:] = tau_ext + M_w[r]
+                    aero_log[j][k] = F_w[r]
+                if wind_log[j] is not None:
+                    wind_log[j][k] = preps[j].wind[k]
+                Lj["desired_rotation"][k], Lj["thrust"][k], Lj["moment"][k] = R_d[r], f[r], M[r]
+                Lj["rotor_thrust_cmd"][k], Lj["rotor_speed_cmd"][k] = thrusts[r], w_cmd[r]
+                Lj["e_R"][k], Lj["e_omega"][k] = e_R[r], e_w[r]
+                saturated[j][k] = sat[r]
+                reason = s._crash_check(pos[r], x_r[r], bool(airborne[j]))
+                airborne[j] = airborne[j] or pos[r, 2] > z_takeoff[j]
+                last_k[j] = k
+                if reason is not None:
+                    reasons[j], n_done[j], flying[j] = reason, k + 1, False
+                elif k == K[j] - 1:
+                    flying[j] = False
+                else:
+                    step.append((r, j))
+            for _ in range(n_sub):
+                for r, j in step:
+                    p = preps[j]
+                    w[j] = w_cmd[r] + (w[j] - w_cmd[r]) * alpha[j]
+                    w_act = w[j] if p.motor_n is None else np.maximum(w[j] + p.motor_n[k], 0.0)
+                    s = sims[j]
+                    s.data.ctrl[views[j][4]] = k_f[j] * w_act * w_act
+                    mujoco.mj_step(s.sim.model, s.data)
+        for j, (s, i) in enumerate(zip(sims, idx)):
+            s._w, s._airborne = w[j].copy(), bool(airborne[j])
+            s.controller.integral = integral[j].copy()
+            logs[i] = s._finish(preps[j], L[j], saturated[j], int(n_done[j]), int(last_k[j]), reasons[j],
+                                wind_log[j], aero_log[j])
+        return logs
