@@ -2,6 +2,8 @@
 
 ``train(TrainConfig(...))`` writes under ``out_dir``: ``{algo}_final.zip`` (the last model),
 ``best_model.zip`` (best mean evaluation return, SB3's ``EvalCallback``), ``eval/evaluations.npz``,
+``logs/progress.csv`` (SB3's training log: returns, episode lengths, losses per rollout),
+``monitor/*.monitor.csv`` (every training episode's return, length and time),
 ``checkpoints/{algo}_<steps>_steps.zip`` and ``train_config.json``.
 """
 from __future__ import annotations
@@ -100,8 +102,9 @@ def worker_env(torch_threads: int | None = None, **kwargs):
     return gymnasium.make(ENV_ID, **kwargs)
 
 
-def make_envs(cfg: TrainConfig, n_envs: int, seed: int):
-    """An SB3 VecEnv of ``n_envs`` monitored ``SE3Waypoints-v0`` envs (subprocesses if > 1)."""
+def make_envs(cfg: TrainConfig, n_envs: int, seed: int, monitor_dir: str | None = None):
+    """An SB3 VecEnv of ``n_envs`` monitored ``SE3Waypoints-v0`` envs (subprocesses if > 1); with
+    ``monitor_dir`` each env's episodes go to a CSV there."""
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
@@ -110,7 +113,8 @@ def make_envs(cfg: TrainConfig, n_envs: int, seed: int):
         kwargs["torch_threads"] = cfg.torch_threads
     vec_cls = SubprocVecEnv if n_envs > 1 else DummyVecEnv
     extra = {"vec_env_kwargs": {"start_method": "forkserver"}} if n_envs > 1 else {}
-    return make_vec_env(worker_env, n_envs=n_envs, seed=seed, env_kwargs=kwargs, vec_env_cls=vec_cls, **extra)
+    return make_vec_env(worker_env, n_envs=n_envs, seed=seed, env_kwargs=kwargs, vec_env_cls=vec_cls,
+                        monitor_dir=monitor_dir, **extra)
 
 
 def effective_timesteps(cfg: TrainConfig, policy: PolicyConfig) -> int:
@@ -136,7 +140,7 @@ def train(cfg: TrainConfig, policy: PolicyConfig | None = None) -> Path:
     atomic_write_text(out / "train_config.json", json.dumps(
         {"train": dataclasses.asdict(cfg), "policy": dataclasses.asdict(policy), "effective_timesteps": steps},
         indent=2) + "\n")
-    envs = make_envs(cfg, cfg.n_envs, cfg.seed)
+    envs = make_envs(cfg, cfg.n_envs, cfg.seed, monitor_dir=str(out / "monitor"))
     callbacks = []
     eval_env = None
     if cfg.checkpoint_freq:
@@ -146,7 +150,8 @@ def train(cfg: TrainConfig, policy: PolicyConfig | None = None) -> Path:
         eval_env = make_envs(cfg, 1, cfg.eval_seed)
         callbacks.append(_seeded_eval_callback(
             eval_env, cfg.eval_seed, n_eval_episodes=cfg.n_eval_episodes, eval_freq=max(cfg.eval_freq // cfg.n_envs, 1),
-            deterministic=True, best_model_save_path=str(out), log_path=str(out / "eval"), verbose=0))
+            deterministic=True, best_model_save_path=str(out), log_path=str(out / "eval"), verbose=0,
+            warn=False))  # the evaluation env is one in-process env by design; its type may differ
     try:
         if cfg.init is None:
             model = make_model(cfg.algo, envs, policy, seed=cfg.seed)
@@ -156,6 +161,9 @@ def train(cfg: TrainConfig, policy: PolicyConfig | None = None) -> Path:
             model = load_model(cfg.init, cfg.algo)
             model.set_env(envs)
             model.set_random_seed(cfg.seed)
+        from stable_baselines3.common.logger import configure
+
+        model.set_logger(configure(str(out / "logs"), ["csv"]))  # logs/progress.csv, one row per rollout
         model.learn(total_timesteps=steps, callback=callbacks, progress_bar=cfg.progress_bar,
                     reset_num_timesteps=cfg.init is None)
         final = out / f"{cfg.algo}_final.zip"

@@ -120,6 +120,12 @@ def test_rl_train_and_eval_cli(ckpt, tmp_path, capsys):
     assert rc == 0
     model = out / "ppo_final.zip"
     assert model.exists() and (out / "best_model.zip").exists() and list((out / "checkpoints").glob("*.zip"))
+    import csv
+
+    rows = list(csv.DictReader((out / "logs" / "progress.csv").open()))  # a record of the training
+    assert rows[-1]["time/total_timesteps"] == "32"
+    assert any(r.get("eval/mean_reward") for r in rows) and any(r.get("train/loss") for r in rows)
+    assert list((out / "monitor").glob("*.monitor.csv")) and (out / "eval" / "evaluations.npz").exists()
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["model"] == str(model)
     # fine-tuning continues the saved model
     rc = main(["rl", "train", "--timesteps", "16", "--generator", str(ckpt), "--n-waypoints", "1", "--eval-freq", "0",
