@@ -79,9 +79,7 @@ def run(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps({k: payload[k] for k in ("results", "targets")}, default=float))
         return 0
-    from pathlib import Path
-
-    from se3gym.outputs import check_dir, check_file, wrote
+    from se3gym.generator.loop import check_outputs, wrote_outputs
 
     if args.stage == "stage1":
         from finetune.stage1 import load_stage1, train_stage1 as train_stage
@@ -96,13 +94,11 @@ def run(args: argparse.Namespace) -> int:
         if args.anchor:
             cfg = dataclasses.replace(cfg, quad=dataclasses.replace(cfg.quad, anchor=args.anchor))
     ft = cfg.finetune
-    check_dir(ft.out_dir, stems=["last", "log"], force=args.force, what="run folder (finetune.out_dir)")
-    if ft.export:
-        check_file(ft.export, force=args.force, what="export (finetune.export)")
+    check_outputs(ft, "finetune", force=args.force)
     import torch
 
     torch.set_num_threads(ft.threads)  # the run's thread count: set here, by the command
     metrics, _ = train_stage(cfg, resume=not args.no_resume)
-    wrote(*(Path(ft.out_dir) / n for n in ("last.pt", "log.csv") if (Path(ft.out_dir) / n).exists()), ft.export or None)
+    wrote_outputs(ft)
     print(json.dumps(metrics, default=float))
     return 0

@@ -439,13 +439,19 @@ class Simulator:
         n_x, n_v, E_R, n_w = self._noise(K)
         dist = self.disturbance
         motor_n = self._rng.standard_normal((K, 4)) * dist.motor_noise if dist.motor_noise > 0 else None
-        wind = None
-        if self._wind is not None:  # a flight starts where the last ended: its first sample is that one's last
-            last = self._wind_last
-            wind = self._wind.sample(K) if last is None else np.vstack([last[None], self._wind.sample(K - 1)])
-            self._wind_last = wind[-1]
+        wind = self._wind_samples(K)
         return SimpleNamespace(K=K, ref=ref, t=t, ff=ff, n_x=n_x, n_v=n_v, E_R=E_R, n_w=n_w, motor_n=motor_n,
                                wind=wind)
+
+    def _wind_samples(self, K: int) -> np.ndarray | None:
+        """(K, 3) air velocity of the next K samples, None in still air. A flight starts where the
+        last one ended, so its first sample is that flight's last."""
+        if self._wind is None:
+            return None
+        last = self._wind_last
+        wind = self._wind.sample(K) if last is None else np.vstack([last[None], self._wind.sample(K - 1)])
+        self._wind_last = wind[-1]
+        return wind
 
     def _finish(self, p, L, saturated, n_done: int, k: int, crash_reason, wind_log, aero_log) -> FlightLog:
         """Close a flight of ``_prepare``'s ``p`` after sample ``k``: the simulator's clock and crash
@@ -490,7 +496,8 @@ class Simulator:
         sim, data, model, sp = self.sim, self.data, self.model, self.sim.params
         dist, K = self.disturbance, cmd.shape[0]
         cmd = np.clip(cmd, sp.omega_min, sp.omega_max)
-        wind = self._wind.sample(K + 1) if self._wind is not None else np.zeros((K + 1, 3))
+        wind = self._wind_samples(K + 1)
+        wind = np.zeros((K + 1, 3)) if wind is None else wind
         motor_n = self._rng.standard_normal((K, 4)) * dist.motor_noise if dist.motor_noise > 0 else None
         alpha = math.exp(-sim.timestep / (sp.tau_motor * self.draw["motor_tau"]))
         k_f, w = sp.k_f * self.draw["thrust"], self._w

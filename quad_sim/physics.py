@@ -86,37 +86,32 @@ def aero_wrench(aero: Aero, R: np.ndarray, v_world: np.ndarray, omega_body: np.n
     Returns:
         ``(F_body (3,) [N], M_body (3,) [N m])`` about the centre of mass.
     """
-    v_b = R.T @ (np.asarray(v_world, dtype=float) - np.asarray(wind_world, dtype=float))
-    r = np.zeros((4, 3))
-    r[:, :2] = rotor_xy
-    v_i = v_b + np.cross(omega_body, r)  # (4, 3) airspeed at each hub
-    W = np.abs(np.asarray(rotor_speeds, dtype=float))[:, None]
-    F_i = -W * v_i * np.array([aero.k_d, aero.k_d, aero.k_z])
-    F_i[:, 2] += aero.k_h * (v_i[:, 0] ** 2 + v_i[:, 1] ** 2)
-    F = F_i.sum(0) - np.asarray(aero.c_D) * np.linalg.norm(v_b) * v_b
-    M = np.cross(r, F_i).sum(0)
-    return F, M
+    F, M = aero_wrench_batch(aero, np.asarray(R, dtype=float)[None], np.asarray(v_world, dtype=float)[None],
+                             np.asarray(omega_body, dtype=float)[None], np.asarray(wind_world, dtype=float)[None],
+                             np.asarray(rotor_speeds, dtype=float)[None], rotor_xy)
+    return F[0], M[0]
 
 
 def aero_wrench_batch(aero, R, v_world, omega_body, wind_world, rotor_speeds, rotor_xy):
     """:func:`aero_wrench` for N vehicles: R (N, 3, 3), v_world, omega_body, wind_world (N, 3),
     rotor_speeds (N, 4); ``aero`` one :class:`Aero` or a sequence of N. Returns (N, 3), (N, 3)."""
-    aeros = [aero] * len(R) if isinstance(aero, Aero) else list(aero)
-    k_d = np.array([a.k_d for a in aeros])[:, None]
-    k_z = np.array([a.k_z for a in aeros])[:, None]
-    k_h = np.array([a.k_h for a in aeros])[:, None]
-    c_D = np.array([a.c_D for a in aeros])
+    if isinstance(aero, Aero):
+        k_d, k_z, k_h, c_D = aero.k_d, aero.k_z, aero.k_h, np.asarray(aero.c_D)
+    else:  # one model per vehicle (randomised drag): the coefficients as (N, 1) and (N, 3) columns
+        k_d, k_z, k_h = (np.array([getattr(a, n) for a in aero])[:, None] for n in ("k_d", "k_z", "k_h"))
+        c_D = np.array([a.c_D for a in aero])
     v_b = np.einsum("nji,nj->ni", R, np.asarray(v_world, dtype=float) - np.asarray(wind_world, dtype=float))
-    r = np.zeros((4, 3))
-    r[:, :2] = rotor_xy
     om = np.asarray(omega_body, dtype=float)
-    v_i = v_b[:, None, :] + np.cross(om[:, None, :], r[None])  # (N, 4, 3)
-    W = np.abs(np.asarray(rotor_speeds, dtype=float))[..., None]
-    F_i = np.empty_like(v_i)
-    F_i[..., :2] = -W * v_i[..., :2] * k_d[:, :, None]
-    F_i[..., 2] = -W[..., 0] * v_i[..., 2] * k_z + k_h * (v_i[..., 0] ** 2 + v_i[..., 1] ** 2)
-    F = F_i.sum(1) - c_D * np.linalg.norm(v_b, axis=1, keepdims=True) * v_b
-    M = np.cross(r[None], F_i).sum(1)
+    rx, ry = np.asarray(rotor_xy, dtype=float).T  # (4,) each; the rotor plane is z = 0
+    # hub airspeeds v_i = v_b + omega x r_i, written out for r_i = (rx, ry, 0): (N, 4) components
+    vx = v_b[:, :1] - om[:, 2:] * ry
+    vy = v_b[:, 1:2] + om[:, 2:] * rx
+    vz = v_b[:, 2:] + om[:, :1] * ry - om[:, 1:2] * rx
+    W = np.abs(np.asarray(rotor_speeds, dtype=float))
+    Fx, Fy = -W * k_d * vx, -W * k_d * vy
+    Fz = -W * k_z * vz + k_h * (vx * vx + vy * vy)
+    F = np.stack((Fx.sum(1), Fy.sum(1), Fz.sum(1)), 1) - c_D * np.linalg.norm(v_b, axis=1, keepdims=True) * v_b
+    M = np.stack(((ry * Fz).sum(1), -(rx * Fz).sum(1), (rx * Fy - ry * Fx).sum(1)), 1)  # sum_i r_i x F_i
     return F, M
 
 

@@ -53,6 +53,19 @@ def int_range(lo: int, hi: int | None = None):
     return parse
 
 
+def split_names(tokens, allowed, what: str) -> list[str]:
+    """Names from ``allowed`` in ``tokens`` (a string or strings, each comma- or space-separated:
+    ``"W0,WH"``, ``["W0", "WH"]`` and ``["W0,WH", "WB"]`` all give W0, WH), duplicates dropped;
+    ``ValueError`` naming the option ``--what`` and the bad names otherwise."""
+    toks = [tokens] if isinstance(tokens, str) else list(tokens)
+    names = [t for tok in toks for t in str(tok).replace(",", " ").split()]
+    bad = [t for t in names if t not in allowed]
+    if bad or not names:
+        raise ValueError(f"--{what}: {', '.join(bad) or repr(tokens)}: expected names from {', '.join(allowed)} "
+                         "(comma- or space-separated)")
+    return list(dict.fromkeys(names))
+
+
 def name_list(choices) -> "callable":
     """An argparse ``type`` for ``nargs="+"`` options taking names from ``choices``, each token
     comma- or space-separated (``--families W0,WH WB`` is W0, WH, WB); returns the token's names.
@@ -60,11 +73,10 @@ def name_list(choices) -> "callable":
     choices = tuple(choices)
 
     def parse(text: str) -> list[str]:
-        names = [t for t in text.replace(",", " ").split() if t]
-        bad = [t for t in names if t not in choices]
-        if bad or not names:
-            raise argparse.ArgumentTypeError(f"{', '.join(bad) or repr(text)}: expected names from {', '.join(choices)}")
-        return names
+        try:
+            return split_names(text, choices, "names")
+        except ValueError as exc:  # argparse prefixes the option's name itself
+            raise argparse.ArgumentTypeError(str(exc).removeprefix("--names: ")) from None
 
     parse.__name__ = "list"
     return parse

@@ -144,10 +144,11 @@ def run(args: argparse.Namespace) -> int:
     fly_s = time.perf_counter() - t1
     reached = waypoints_reached(log.position, plan.goals)
     t_plan, g_plan = plan.planned_poses(dt=0.01)
-    att = np.degrees(log.planned_vs_flown_attitude(t_plan + float(ref.t[0]), g_plan[:, :3, :3]))
+    t_plan = t_plan + float(ref.t[0])  # on the flight's clock
+    att = np.degrees(log.planned_vs_flown_attitude(t_plan, g_plan[:, :3, :3]))
     rrd = None
     if not args.no_rrd:
-        rrd = str(log.to_rerun(args.rrd, waypoints=plan.goals[:, :3, 3], plan=(t_plan + float(ref.t[0]), g_plan)))
+        rrd = str(log.to_rerun(args.rrd, waypoints=plan.goals[:, :3, 3], plan=(t_plan, g_plan)))
     summary = {
         "waypoints": course.K,
         "waypoints_reached": reached,

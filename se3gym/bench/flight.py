@@ -156,12 +156,9 @@ def batch_timing(quad, n: int, single_rtf: float, args) -> dict:
 
 def _names(tokens) -> list[str]:
     from quad_sim import PRESETS
+    from se3gym.cli import split_names
 
-    names = [t for tok in tokens for t in str(tok).replace(",", " ").split()]
-    bad = [n for n in names if n not in PRESETS]
-    if bad or not names:
-        raise ValueError(f"--physics must name some of {', '.join(PRESETS)} (or 'none'), got {tokens}")
-    return list(dict.fromkeys(names))
+    return split_names(tokens, PRESETS, "physics")
 
 
 def _course_references(n: int, duration: float | None):

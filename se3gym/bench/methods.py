@@ -91,15 +91,10 @@ def command_line(runner: str, args: argparse.Namespace) -> str:
 
 
 def parse_list(text, allowed, what: str) -> list[str]:
-    """Names from ``allowed``: ``text`` a string or a list of strings, each comma- or
-    space-separated (``"W0,WH"``, ``["W0", "WH"]`` and ``["W0,WH", "WB"]`` all work, as in
-    ``se3gym data``)."""
-    tokens = [text] if isinstance(text, str) else list(text)
-    items = [x for t in tokens for x in str(t).replace(",", " ").split()]
-    bad = [x for x in items if x not in allowed]
-    if bad or not items:
-        raise ValueError(f"--{what} must name some of {', '.join(allowed)} (comma- or space-separated); got {text!r}")
-    return list(dict.fromkeys(items))
+    """Names from ``allowed`` (``se3gym.cli.split_names``: comma- or space-separated, as in ``se3gym data``)."""
+    from se3gym.cli import split_names
+
+    return split_names(text, allowed, what)
 
 
 def load_generator(checkpoint):

@@ -22,7 +22,7 @@ from torch import Tensor
 
 from se3gym.generator import checkpoint as ckpt
 
-__all__ = ["Hooks", "lr_at", "resume_state", "run"]
+__all__ = ["Hooks", "check_outputs", "lr_at", "resume_state", "run", "wrote_outputs"]
 
 
 def lr_at(cfg, step: int) -> float:
@@ -54,6 +54,25 @@ class Hooks:
         default=lambda step, means: {"loss": f"{means['loss']:.3g}", "pose": f"{means.get('pose', 0):.3g}"})
     extra_state: Callable[[], dict] = dict
     log_key: Callable[[str], bool] = lambda key: True
+
+
+def check_outputs(cfg, section: str, force: bool = False) -> None:
+    """Before a run: its ``out_dir`` and ``export`` (of a ``LoopConfig`` in TOML section
+    ``section``) can be written, and a shipped export is replaced only with ``force``."""
+    from se3gym.outputs import check_dir, check_file
+
+    check_dir(cfg.out_dir, stems=["last", "log"], force=force, what=f"run folder ({section}.out_dir)")
+    if cfg.export:
+        check_file(cfg.export, force=force, what=f"export ({section}.export)")
+
+
+def wrote_outputs(cfg) -> None:
+    """After a run: print the files it wrote (snapshot, CSV log, export)."""
+    from se3gym.outputs import wrote
+
+    out = Path(cfg.out_dir)
+    wrote(*(out / n for n in ("last.pt", "log.csv") if (out / n).exists()),
+          cfg.export if cfg.export and Path(cfg.export).exists() else None)
 
 
 def resume_state(last: Path, gen, opt, dtype) -> tuple[int, float, dict, dict]:

@@ -21,7 +21,6 @@ import dataclasses
 import hashlib
 import math
 import os
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -326,10 +325,9 @@ def train(run: RunConfig, resume: bool = True, log=print) -> tuple[dict, Generat
         return {"stage": f"{nf}x{nph}", "loss": f"{means['loss']:.3g}", "pose": f"{means.get('pose', 0):.3g}",
                 "dyn": f"{means.get('dyn', 0):.3g}"}
 
-    t_start = time.perf_counter()
     hooks = loop.Hooks(batch_loss=batch_loss, after_step=after_step, measure=measure, postfix=postfix,
                        extra_state=lambda: mult.state_dict())
-    metrics, step, _ = loop.run(gen, model, opt, tc, hooks, meta=meta, desc="se3gym train", step0=step0,
+    metrics, step, elapsed = loop.run(gen, model, opt, tc, hooks, meta=meta, desc="se3gym train", step0=step0,
                                 elapsed0=elapsed0, metrics=metrics, main_process=rank == 0, log=log)
     if world > 1:  # the replicas must agree: largest parameter difference to rank 0
         diff = torch.zeros((), dtype=torch.float64)
@@ -340,7 +338,7 @@ def train(run: RunConfig, resume: bool = True, log=print) -> tuple[dict, Generat
         dist.all_reduce(diff, op=dist.ReduceOp.MAX)
         metrics["ddp_param_max_diff"] = float(diff)
     if rank == 0 and tc.export:
-        ckpt.save(gen, tc.export, {**meta, "metrics": metrics, "step": step, "elapsed_s": elapsed0 + time.perf_counter() - t_start})
+        ckpt.save(gen, tc.export, {**meta, "metrics": metrics, "step": step, "elapsed_s": elapsed})
         log(f"exported {tc.export}")
     if world > 1:
         dist.barrier()

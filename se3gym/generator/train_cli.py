@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 
 def build_parser(parser: argparse.ArgumentParser) -> None:
@@ -20,7 +19,7 @@ def run(args: argparse.Namespace) -> int:
     import dataclasses
 
     from se3gym.generator.train import RunConfig, train
-    from se3gym.outputs import check_dir, check_file, wrote
+    from se3gym.generator.loop import check_outputs, wrote_outputs
 
     cfg = RunConfig.from_toml(args.config)
     over = {k: v for k, v in (("steps", args.steps), ("out_dir", args.out_dir), ("export", args.export)) if v is not None}
@@ -28,9 +27,7 @@ def run(args: argparse.Namespace) -> int:
         over["progress"] = False
     if over:
         cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **over))
-    check_dir(cfg.train.out_dir, stems=["last", "log"], force=args.force, what="run folder (train.out_dir)")
-    if cfg.train.export:
-        check_file(cfg.train.export, force=args.force, what="export (train.export)")
+    check_outputs(cfg.train, "train", force=args.force)
     import torch
 
     torch.set_num_threads(cfg.train.threads)  # the run's thread count: set here, by the command
@@ -38,6 +35,5 @@ def run(args: argparse.Namespace) -> int:
     final = {k: metrics[k] for k in sorted(metrics) if k.startswith("val_")}
     if final:  # rank 0 only under torchrun
         print(final, flush=True)
-        wrote(*(Path(cfg.train.out_dir) / n for n in ("last.pt", "log.csv") if (Path(cfg.train.out_dir) / n).exists()),
-              cfg.train.export or None)
+        wrote_outputs(cfg.train)
     return 0
