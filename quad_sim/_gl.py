@@ -21,3 +21,25 @@ def choose_headless_gl() -> str | None:
         return None
     os.environ["MUJOCO_GL"] = "egl"
     return "egl"
+
+
+_LLVM_ORDERED = False
+
+
+def load_llvm_users_first() -> None:
+    """Import triton (torch's GPU compiler, shipped with torch's Linux wheels) before the first GL
+    context. Mesa's software renderer (llvmpipe, what EGL gives without a GPU) and triton both load
+    an LLVM; in the order Mesa then triton, triton's import kills the process with a segmentation
+    fault — which ``import torch._dynamo`` does lazily, e.g. when stable-baselines3 builds a policy
+    after a frame was rendered. In the order triton then Mesa both work."""
+    global _LLVM_ORDERED
+    if _LLVM_ORDERED:
+        return
+    _LLVM_ORDERED = True
+    import importlib.util
+
+    if importlib.util.find_spec("triton") is not None:
+        try:
+            import triton  # noqa: F401
+        except Exception:  # a broken triton is torch's business, not the renderer's
+            pass

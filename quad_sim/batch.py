@@ -3,7 +3,10 @@
 Each vehicle is a :class:`~quad_sim.Simulator` of its own (its MuJoCo data, model copy where
 randomised, random generator, wind, latency buffer): resets, states, the per-flight preparation
 (reference on the control grid, flatness feed-forward, noise and wind draws) and the closing of a
-flight are those of the single simulator, not copies. What is batched is the step: the states of
+flight are those of the single simulator, not copies. With the compiled loop (the default,
+:mod:`quad_sim._loop`) each vehicle's whole flight runs in one compiled function and the vehicles
+are split over threads (the kernels release the GIL). With the Python loop (``loop="python"``)
+what is batched is the step: the states of
 all flying vehicles are read, measured, controlled (:meth:`GeometricController.control_batch`,
 tested equal to the scalar law) and given their aerodynamic wrench at once, then each vehicle's
 motors and ``mj_step`` run. Vehicles whose reference ends (references may differ in length) or that
@@ -13,19 +16,29 @@ simulators with the same seeds (tested to ~1e-12), at a fraction of the per-vehi
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from typing import Sequence
 
 import mujoco
 import numpy as np
 
 from quad_sim.controller import ControllerConfig, GeometricController
-from quad_sim.flight import MAX_DT_CONTROL, Disturbance, FlightLog, Simulator, _log_arrays
+from quad_sim.flight import MAX_DT_CONTROL, Disturbance, FlightLog, Simulator, _check_loop, _log_arrays
 from quad_sim.model import Quadrotor
 from quad_sim.physics import aero_wrench_batch
 from quad_sim.reference import FlatReference
 from quad_sim.so3np import quat_wxyz_to_R
 
 __all__ = ["BatchSimulator"]
+
+
+def _threads(threads: int | None) -> int:
+    if threads is None:
+        return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"threads must be an int >= 1 or None, got {threads!r}")
+    return threads
 
 
 class BatchSimulator:
@@ -37,21 +50,50 @@ class BatchSimulator:
         controller_config: the gains every vehicle is flown with (default ``ControllerConfig()``).
         disturbance: the world of every vehicle (its draws are per vehicle, from the generator each
             is reset with).
-        dt_control, divergence_bound, floor_margin: as :class:`~quad_sim.Simulator`'s.
+        dt_control, divergence_bound, floor_margin, loop: as :class:`~quad_sim.Simulator`'s.
+        threads: threads the compiled loop splits the vehicles over (default: the cores this
+            process may use); the flights do not depend on it. The Python loop runs in one thread.
     """
 
     def __init__(self, n: int, quad: Quadrotor | None = None, *, controller_config: ControllerConfig | None = None,
                  disturbance: Disturbance | None = None, dt_control: float = MAX_DT_CONTROL,
-                 divergence_bound: float = 1.0, floor_margin: float = 0.05) -> None:
+                 divergence_bound: float = 1.0, floor_margin: float = 0.05, loop: str | None = None,
+                 threads: int | None = None) -> None:
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise ValueError(f"n must be an int >= 1, got {n!r}")
         quad = Quadrotor.crazyflie() if quad is None else quad
         cfg = ControllerConfig() if controller_config is None else controller_config
         self.quad, self.n = quad, n
         self.controller = GeometricController(quad.params, cfg)  # the batched law (shared parameters)
+        self.loop = _check_loop(loop)
+        self.threads = _threads(threads)
         self.sims = [Simulator(quad, GeometricController(quad.params, cfg), disturbance=disturbance,
-                               dt_control=dt_control, divergence_bound=divergence_bound, floor_margin=floor_margin)
+                               dt_control=dt_control, divergence_bound=divergence_bound, floor_margin=floor_margin,
+                               loop=self.loop)
                      for _ in range(n)]
+
+    @classmethod
+    def of(cls, sims: Sequence[Simulator], *, threads: int | None = None) -> "BatchSimulator":
+        """A batch of existing simulators (e.g. the vehicles of N environments), flown together.
+        They must share the model's parameters, the controller's gains, the world, the control
+        period and the loop; each keeps its own state and random generator."""
+        sims = list(sims)
+        if not sims or not all(isinstance(s, Simulator) for s in sims):
+            raise ValueError("BatchSimulator.of needs a non-empty sequence of quad_sim.Simulator")
+        s0 = sims[0]
+        for i, s in enumerate(sims[1:], 1):
+            for what, a, b in (("model parameters", s.sim.params, s0.sim.params),
+                               ("controller gains", s.controller.config, s0.controller.config),
+                               ("controller model", s.controller.params, s0.controller.params),
+                               ("disturbance", s.disturbance, s0.disturbance), ("dt_control", s.dt_control, s0.dt_control),
+                               ("physics timestep", s.sim.timestep, s0.sim.timestep), ("loop", s.loop, s0.loop)):
+                if a != b:
+                    raise ValueError(f"BatchSimulator.of: simulator {i} differs from simulator 0 in its {what}")
+        b = cls.__new__(cls)
+        b.quad, b.n, b.sims, b.loop = s0.quad, len(sims), sims, s0.loop
+        b.controller = GeometricController(s0.controller.params, s0.controller.config)
+        b.threads = _threads(threads)
+        return b
 
     def __len__(self) -> int:
         return self.n
@@ -67,17 +109,50 @@ class BatchSimulator:
         """``Simulator.reset_to_reference`` of vehicle ``i``."""
         return self.sims[i].reset_to_reference(reference, rng=rng)
 
-    def fly(self, references: Sequence[FlatReference | None]) -> list[FlightLog | None]:
+    def fly(self, references: Sequence[FlatReference | None], *, errors: str = "raise") -> list[FlightLog | None]:
         """Fly vehicle i along ``references[i]`` (None: it sits this flight out), all in lock-step;
-        returns each vehicle's log (None where it did not fly)."""
+        returns each vehicle's log (None where it did not fly).
+
+        ``errors``: what a reference that cannot be flown does (a singular reference, a simulator
+        not reset or crashed: the errors of ``Simulator.fly``) — ``"raise"``: nothing flies and the
+        first error is raised; ``"return"``: that vehicle's entry is the exception and the others fly.
+        """
         if len(references) != self.n:
             raise ValueError(f"need {self.n} references (None to skip a vehicle), got {len(references)}")
+        if errors not in ("raise", "return"):
+            raise ValueError(f"errors must be 'raise' or 'return', got {errors!r}")
         idx = [i for i, r in enumerate(references) if r is not None]
+
+        def prepare(i):
+            try:
+                return self.sims[i]._prepare(references[i])
+            except (ValueError, RuntimeError) as exc:  # checked before any random draw: nothing consumed
+                return exc
+
+        if self.loop == "compiled" and self.threads > 1 and len(idx) > 1:
+            # each vehicle's draws come from its own generator: preparing in threads changes nothing
+            with ThreadPoolExecutor(min(self.threads, len(idx))) as pool:
+                prepared = list(pool.map(prepare, idx))
+        else:
+            prepared = [prepare(i) for i in idx]
+        logs: list = [None] * self.n
+        failed = [(i, p) for i, p in zip(idx, prepared) if isinstance(p, Exception)]
+        if failed and errors == "raise":
+            raise failed[0][1]
+        for i, exc in failed:
+            logs[i] = exc
+        keep = [j for j, p in enumerate(prepared) if not isinstance(p, Exception)]
+        idx, preps = [idx[j] for j in keep], [prepared[j] for j in keep]
         sims = [self.sims[i] for i in idx]
-        preps = [s._prepare(references[i]) for s, i in zip(sims, idx)]
         m = len(sims)
-        logs: list[FlightLog | None] = [None] * self.n
         if m == 0:
+            return logs
+        if self.loop == "compiled":  # each vehicle's whole flight compiled; vehicles split over threads
+            from quad_sim._loop import fly_many
+
+            for j, (res, s, i) in enumerate(zip(fly_many(sims, preps, self.controller, self.threads), sims, idx)):
+                L, saturated, n_done, k, reason, aero_log = res
+                logs[i] = s._finish(preps[j], L, saturated, n_done, k, reason, preps[j].wind, aero_log)
             return logs
         c = self.controller
         K = np.array([p.K for p in preps])

@@ -2,7 +2,8 @@
 
 ``Simulator`` keeps the vehicle state between flights (segment after segment, as the Gymnasium
 environment flies them); ``fly(reference) -> FlightLog`` is a fresh ``Simulator`` started at the
-reference's initial state, flying it once. The step loop lives only in ``Simulator.fly``.
+reference's initial state, flying it once. The step loop of one vehicle lives in ``Simulator.fly``
+(the numpy reference) and, compiled, in :mod:`quad_sim._loop` (the default; the same flights).
 
 The step loop (per control period ``dt_control``, split into physics steps of the model's timestep):
 measure the state (plus seeded sensor noise, if any), run the controller, turn its rotor-thrust
@@ -44,6 +45,26 @@ def _log_arrays(K: int) -> dict[str, np.ndarray]:
         ("position", (3,)), ("velocity", (3,)), ("quat_wxyz", (4,)), ("rotation", (3, 3)), ("body_rates", (3,)),
         ("desired_rotation", (3, 3)), ("thrust", ()), ("moment", (3,)), ("rotor_thrust_cmd", (4,)),
         ("rotor_speed", (4,)), ("rotor_speed_cmd", (4,)), ("e_R", (3,)), ("e_omega", (3,)))}
+
+
+def _check_loop(loop: str | None, controller: GeometricController | None = None) -> str:
+    """The loop to fly with: ``loop`` checked, or the default; a controller whose control law is
+    overridden (a subclass) is flown by the Python loop, which calls it."""
+    from quad_sim import _loop
+
+    custom = controller is not None and any(
+        getattr(type(controller), name) is not getattr(GeometricController, name)
+        for name in ("control", "control_batch", "allocate", "rotor_commands", "rotor_commands_batch"))
+    if loop is None:
+        return "python" if custom else _loop.default_loop()
+    if loop not in _loop.LOOPS:
+        raise ValueError(f"loop must be one of {_loop.LOOPS} or None, got {loop!r}")
+    if loop == "compiled" and not _loop.available():
+        raise ValueError(f"the compiled flight loop is unavailable here ({_loop.unavailable_reason()}); use loop='python'")
+    if loop == "compiled" and custom:
+        raise ValueError(f"the compiled loop flies GeometricController's own law; {type(controller).__name__} "
+                         "overrides it: use loop='python'")
+    return loop
 
 
 def _tuple3(v, name: str) -> tuple[float, float, float]:
@@ -154,16 +175,21 @@ class Simulator:
         dt_control: control period [s], at most 0.002 and a whole multiple of the physics timestep.
         divergence_bound: position error [m] beyond which a flight counts as diverged.
         floor_margin: depth [m] below z = 0 at which the body counts as below the floor.
+        loop: ``"compiled"`` (the closed loop in one numba function, :mod:`quad_sim._loop`; the
+            default where it is available) or ``"python"`` (the numpy reference loop); the same
+            flights to rounding (tested). ``QUAD_SIM_LOOP=python`` makes the Python loop the default;
+            a controller subclass that overrides the control law is flown by the Python loop.
 
     After a crash the simulator refuses to fly until the next ``reset``.
     """
 
     def __init__(self, quad: Quadrotor | None = None, controller: GeometricController | None = None, *,
                  disturbance: Disturbance | None = None, dt_control: float = MAX_DT_CONTROL,
-                 divergence_bound: float = 1.0, floor_margin: float = 0.05) -> None:
+                 divergence_bound: float = 1.0, floor_margin: float = 0.05, loop: str | None = None) -> None:
         quad = Quadrotor.crazyflie() if quad is None else quad
         self.quad = quad
         self.controller = GeometricController(quad.params) if controller is None else controller
+        self.loop = _check_loop(loop, self.controller)
         self.disturbance = Disturbance() if disturbance is None else disturbance
         if not (0 < dt_control <= MAX_DT_CONTROL + 1e-12):
             raise ValueError(f"dt_control must lie in (0, {MAX_DT_CONTROL}] s (control at >= 500 Hz), got {dt_control}")
@@ -315,6 +341,11 @@ class Simulator:
         flight is the log's last sample (its command is logged, not applied).
         """
         p = self._prepare(reference)
+        if self.loop == "compiled":
+            from quad_sim._loop import fly_many
+
+            (L, saturated, n_done, k, reason, aero_log), = fly_many([self], [p], self.controller)
+            return self._finish(p, L, saturated, n_done, k, reason, p.wind, aero_log)
         K, ref, ff = p.K, p.ref, p.ff
         n_x, n_v, E_R, n_w, motor_n, wind = p.n_x, p.n_v, p.E_R, p.n_w, p.motor_n, p.wind
         dt_control, controller, dist = self.dt_control, self.controller, self.disturbance
@@ -560,6 +591,9 @@ class Simulator:
             raise RuntimeError("Simulator.render() before reset()")
         if self._renderer is None or (self._renderer.width, self._renderer.height) != (width, height):
             self.close()
+            from quad_sim._gl import load_llvm_users_first
+
+            load_llvm_users_first()
             try:
                 self._renderer = mujoco.Renderer(self.model, height, width)
             except Exception as exc:  # no display / no EGL / no OSMesa: mujoco raises several types
@@ -604,6 +638,7 @@ def fly(
     divergence_bound: float = 1.0,
     floor_margin: float = 0.05,
     rng: np.random.Generator | None = None,
+    loop: str | None = None,
 ) -> FlightLog:
     """Fly ``reference`` and record the flight (a fresh :class:`Simulator`, flown once).
 
@@ -618,6 +653,7 @@ def fly(
         floor_margin: depth [m] below z = 0 at which the body counts as below the floor.
         rng: the generator of every random draw (noise, turbulence, parameters); default one
             seeded with ``disturbance.seed``.
+        loop: the flight loop, ``"compiled"`` or ``"python"`` (default: ``Simulator``'s).
 
     Returns:
         FlightLog. The vehicle starts at the reference's initial state: position, velocity, attitude
@@ -626,7 +662,7 @@ def fly(
     if not isinstance(reference, FlatReference):
         raise ValueError(f"reference must be a FlatReference, got {type(reference).__name__}")
     sim = Simulator(quad, controller, disturbance=disturbance, dt_control=dt_control,
-                    divergence_bound=divergence_bound, floor_margin=floor_margin)
+                    divergence_bound=divergence_bound, floor_margin=floor_margin, loop=loop)
     K = int(math.floor(reference.duration / dt_control + 1e-9)) + 1
     if K < 2:
         raise ValueError(f"reference lasts {reference.duration} s, shorter than one control period {dt_control} s")

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 
+import math
+
 import mujoco
 import numpy as np
 
@@ -163,6 +165,16 @@ class Quadrotor:
         if inertia is not None:
             model.body_inertia[self.body_id] = np.asarray(inertia, dtype=float)
         mujoco.mj_setConst(model, mujoco.MjData(model))
+        return Quadrotor(model, params_from_model(model), source=self.source)
+
+    def with_timestep(self, timestep: float) -> "Quadrotor":
+        """A copy whose physics runs at ``timestep`` [s] (the shipped model: 0.001). The control
+        period must stay a whole multiple of it; 0.002 (one physics step per 500 Hz control period)
+        halves the cost of a flight (``se3gym bench flight`` measures what it costs in accuracy)."""
+        if not (isinstance(timestep, (int, float)) and math.isfinite(timestep) and 0 < timestep <= 0.01):
+            raise ValueError(f"timestep must be a number in (0, 0.01] s, got {timestep!r}")
+        model = _copy_model(self.model)
+        model.opt.timestep = float(timestep)
         return Quadrotor(model, params_from_model(model), source=self.source)
 
     def make_data(self) -> mujoco.MjData:

@@ -262,9 +262,13 @@ class WindProcess:
             Ad, Lq, C, x = f
             z = Z[:, offsets[i]:offsets[i + 1]]
             ys = np.empty(K)
-            for k in range(K):
-                ys[k] = float(C[0] @ x)
-                x = Ad @ x + Lq @ z[k]
+            if _compiled_filter is not None:  # the same recursion, compiled (~100x faster)
+                x = np.array(x, dtype=float)
+                _compiled_filter(Ad, Lq, np.ascontiguousarray(C[0]), x, np.ascontiguousarray(z), ys)
+            else:  # pragma: no cover - where numba is missing
+                for k in range(K):
+                    ys[k] = float(C[0] @ x)
+                    x = Ad @ x + Lq @ z[k]
             f[3] = x
             out[:, axis] += ys
         t = self.t + self.dt * np.arange(K)
@@ -285,6 +289,15 @@ class WindProcess:
         self._gusts = live
         self.t = float(t[-1] + self.dt)
         return out
+
+
+def _filter_kernel():
+    from quad_sim import _loop
+
+    return _loop.linear_filter if _loop._NUMBA else None
+
+
+_compiled_filter = _filter_kernel()
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -14,6 +14,9 @@ import sys
 
 ENV_ID = "SE3Waypoints-v0"
 ENTRY_POINT = "se3gym.envs.waypoints:SE3WaypointsEnv"
+#: ``gymnasium.make_vec(ENV_ID, num_envs=N, vectorization_mode="vector_entry_point")``: N lanes with
+#: batched proposals and flights (``se3gym.envs.vector``).
+VECTOR_ENTRY_POINT = "se3gym.envs.vector:SE3WaypointsVectorEnv"
 #: No ``TimeLimit``: the env truncates itself after ``max_steps_per_waypoint x K`` steps, so the
 #: limit scales with the course (``gymnasium.make(..., max_episode_steps=N)`` still adds one).
 MAX_EPISODE_STEPS = None
@@ -24,7 +27,8 @@ def register_envs() -> None:
     import gymnasium
 
     if ENV_ID not in gymnasium.registry:
-        gymnasium.register(id=ENV_ID, entry_point=ENTRY_POINT, max_episode_steps=MAX_EPISODE_STEPS)
+        gymnasium.register(id=ENV_ID, entry_point=ENTRY_POINT, vector_entry_point=VECTOR_ENTRY_POINT,
+                           max_episode_steps=MAX_EPISODE_STEPS)
 
 
 class _GymnasiumHook(importlib.abc.MetaPathFinder):

@@ -8,7 +8,10 @@ the model loaded once outside the timing). Then, per physics preset (``--physics
 planned by the shipped generator, each over ``--seeds`` seeds, with the plain geometric controller
 (PD) and with the preset's controller (``quad_sim.controller_config``: integral action and drag
 feed-forward outside the ideal world): tracking RMS / max, saturation, crash rate and the
-real-time factor of the loop under that preset. Writes ``flight.json`` and ``flight.md``.
+real-time factor of the loop under that preset. Last, the flight loops timed against each other
+in the same run (:func:`loop_timing`: the Python and the compiled loop, one vehicle and ``--batch``
+vehicles, one thread and every core, physics at 1 kHz and 500 Hz). Writes ``flight.json`` and
+``flight.md``.
 """
 from __future__ import annotations
 
@@ -54,7 +57,7 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", type=int, default=3, help="seeds (turbulence, noise, parameters) per preset case")
     parser.add_argument("--courses", type=int, default=3, help="random 4-waypoint courses per preset (0: none)")
     parser.add_argument("--batch", type=int, default=64,
-                        help="vehicles of the BatchSimulator timing (the figure-eight each; 0: skip)")
+                        help="vehicles of the BatchSimulator timings (the figure-eight each; 0: skip)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -99,20 +102,25 @@ def run(args: argparse.Namespace) -> int:
         "results": results,
     }
     md = ("# Flight benchmark\n\nGeometric SE(3) controller on the Crazyflie 2.1 Brushless model, control at 500 Hz, "
-          f"physics at {1 / quad.timestep:.0f} Hz; RTF = simulated s per wall s (one core, best of {args.repeats}, "
+          f"physics at {1 / quad.timestep:.0f} Hz, the default (compiled) flight loop; RTF = simulated s per wall s "
+          f"(one core, best of {args.repeats}, "
           f"1-min load average {os.getloadavg()[0]:.1f} at the end); "
           "settle = time until the position error stays within 1 cm (after the step for `step`).\n\n"
           + table + "\n\n" + "\n".join(f"- `{k}`: {v['description']}" for k, v in results.items()))
     if args.batch < 0:
         raise ValueError(f"--batch must be >= 0, got {args.batch}")
-    if args.batch:
-        bt = batch_timing(quad, args.batch, results["figure_eight"]["real_time_factor"], args)
-        payload["batch"] = bt
-        md += (f"\n\n## Batched simulator\n\n`quad_sim.BatchSimulator`, {bt['n']} vehicles flying the figure-eight "
-               f"({bt['sim_s']:.1f} s each) in lock-step, ideal physics, same process: "
-               f"{bt['vehicle_s_per_wall_s']:.0f} simulated vehicle-seconds per wall second against "
-               f"{bt['single_real_time_factor']:.0f} for the single-vehicle loop above ({bt['ratio_to_single']:.1f}x); "
-               f"the same flights (max position difference to single simulators {bt['parity_max_position_diff']:.1e} m).")
+    lt = loop_timing(quad, args.batch, args)
+    payload["loops"] = lt
+    ltable = loop_table(lt)
+    md += ("\n\n## Flight loops\n\nThe figure-eight "
+           f"({lt['sim_s']:.1f} s), timed per loop in this run (best of {args.repeats}): the numpy loop "
+           "(`loop=\"python\"`, the reference) and the compiled closed loop (`quad_sim._loop`, the default: "
+           "sensors, controller, aerodynamics and motors in one numba function around MuJoCo's own `mj_step`), "
+           f"for one vehicle and for `BatchSimulator` fleets on 1 and {lt['cores']} threads; `500 Hz` physics is "
+           "`Quadrotor.with_timestep(0.002)` (one physics step per control period: half the cost, and what it "
+           "does to tracking is in the last column). Max pos diff: the largest position difference to the "
+           "single Python loop's flight (the same flights to rounding).\n\n" + ltable)
+    print(ltable)
     presets = [] if args.physics == ["none"] else _names(args.physics)
     if presets:
         per, ptable = preset_table(quad, presets, args)
@@ -128,30 +136,66 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def batch_timing(quad, n: int, single_rtf: float, args) -> dict:
-    """Time ``n`` vehicles of the figure-eight in one ``BatchSimulator`` (best of ``--repeats``) and
-    check two of them against single simulators."""
+def loop_timing(quad, n: int, args) -> dict:
+    """Time the flight loops on the figure-eight (best of ``--repeats`` each, same process): the
+    Python loop and the compiled loop for one vehicle, then ``n`` vehicles in a ``BatchSimulator``
+    with the Python loop, the compiled loop on one thread and on every core, and the compiled loop
+    with physics at 500 Hz (one physics step per control period). Each row's flights are compared
+    with the single Python loop's (max position difference), the 500 Hz row by its tracking error."""
     from quad_sim import Simulator
+    from quad_sim import _loop
     from quad_sim import reference as refs
     from quad_sim.batch import BatchSimulator
 
     ref = refs.figure_eight(T=12.0 if args.duration is None else min(12.0, args.duration))
-    best, logs = np.inf, None
-    for _ in range(args.repeats):
-        b = BatchSimulator(n, quad)
-        for i in range(n):
-            b.reset_to_reference(i, ref)
-        t0 = time.perf_counter()
-        logs = b.fly([ref] * n)
-        best = min(best, time.perf_counter() - t0)
-    sim = Simulator(quad)
-    sim.reset_to_reference(ref)
-    single = sim.fly(ref)
-    diff = max(float(np.abs(lg.position - single.position).max()) for lg in logs[:2])
-    rate = n * ref.duration / best
-    return {"n": n, "sim_s": ref.duration, "wall_s": best, "vehicle_s_per_wall_s": rate,
-            "single_real_time_factor": single_rtf, "ratio_to_single": rate / single_rtf,
-            "parity_max_position_diff": diff}
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    coarse = quad.with_timestep(0.002)
+    compiled = _loop.available()
+    plans = [("python", 1, quad, 1)]  # (loop, vehicles, model, threads)
+    if compiled:
+        plans += [("compiled", 1, quad, 1), ("compiled", 1, coarse, 1)]
+    if n:
+        plans += [("python", n, quad, 1)]
+        if compiled:
+            plans += [("compiled", n, quad, 1), ("compiled", n, quad, cores), ("compiled", n, coarse, cores)]
+    rows, base = [], None
+    for loop, vehicles, q, threads in plans:
+        best, logs = np.inf, None
+        for _ in range(args.repeats):
+            if vehicles == 1:
+                sim = Simulator(q, loop=loop)
+                sim.reset_to_reference(ref)
+                t0 = time.perf_counter()
+                logs = [sim.fly(ref)]
+            else:
+                b = BatchSimulator(vehicles, q, loop=loop, threads=threads)
+                for i in range(vehicles):
+                    b.reset_to_reference(i, ref)
+                t0 = time.perf_counter()
+                logs = b.fly([ref] * vehicles)
+            best = min(best, time.perf_counter() - t0)
+        if base is None:
+            base = logs[0]
+        same_grid = q.timestep == quad.timestep
+        rows.append({"loop": loop, "vehicles": vehicles, "physics_hz": round(1 / q.timestep), "threads": threads,
+                     "sim_s": ref.duration, "wall_s": best, "vehicle_s_per_wall_s": vehicles * ref.duration / best,
+                     "max_position_diff_to_python": (max(float(np.abs(lg.position - base.position).max()) for lg in logs)
+                                                     if same_grid else None),
+                     "rms_position_error_mm": 1e3 * float(np.mean([lg.rms_position_error for lg in logs]))})
+    r0 = rows[0]["vehicle_s_per_wall_s"]
+    for r in rows:
+        r["ratio_to_python_single"] = r["vehicle_s_per_wall_s"] / r0
+    return {"reference": "figure_eight", "sim_s": ref.duration, "cores": cores, "compiled_available": compiled,
+            "rows": rows}
+
+
+def loop_table(lt: dict) -> str:
+    header = ["loop", "vehicles", "physics Hz", "threads", "wall s", "vehicle-s per wall s", "x python single",
+              "max pos diff to python m", "RMS err mm"]
+    return markdown_table(header, [[r["loop"], r["vehicles"], r["physics_hz"], r["threads"], r["wall_s"],
+                                    r["vehicle_s_per_wall_s"], r["ratio_to_python_single"],
+                                    "-" if r["max_position_diff_to_python"] is None else r["max_position_diff_to_python"],
+                                    r["rms_position_error_mm"]] for r in lt["rows"]])
 
 
 def _names(tokens) -> list[str]:

@@ -273,7 +273,36 @@ class SE3WaypointsEnv(gym.Env):
             raise ValueError(f"reset option 'course': {exc}") from None
         return course
 
+    # --- the episode as processes -------------------------------------------------------------
+    # reset and step are written as generators that yield what they need from the outside world:
+    # ("propose", Boundary) for the generator's proposal and ("fly", FlatReference) for a flight.
+    # The single env serves each request at once (_drive); the vector env
+    # (se3gym.envs.vector) runs N of them in lock-step and serves their requests in batches (one
+    # generator call, one BatchSimulator flight), so both share every line of the episode logic.
+    def _serve(self, kind: str, payload):
+        if kind == "propose":
+            return propose(self.gen, payload, self.W, refine=self.cfg.refine)
+        if kind == "fly":
+            return self.sim.fly(payload)
+        raise AssertionError(kind)
+
+    def _drive(self, proc):
+        """Run a process to its end, serving its requests one by one (errors go back into it)."""
+        try:
+            kind, payload = next(proc)
+            while True:
+                try:
+                    result, error = self._serve(kind, payload), None
+                except ValueError as exc:
+                    result, error = None, exc
+                kind, payload = proc.send(result) if error is None else proc.throw(error)
+        except StopIteration as stop:
+            return stop.value
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        return self._drive(self._reset_process(seed, options))
+
+    def _reset_process(self, seed, options):
         super().reset(seed=seed)
         self.course = course = self._course_from_options(options)
         self._xiT, self._dxiT = pass_through_twists(course, self.cfg.pass_speed)
@@ -282,7 +311,7 @@ class SE3WaypointsEnv(gym.Env):
         self.sim.reset(g[:3, 3], g[:3, :3], np.zeros(3), np.zeros(3), rng=self.np_random)
         self._target, self._dxi_plan, self._time, self._logs = 0, torch.zeros(6, dtype=_F64), 0.0, []
         self._steps, self._max_steps = 0, self.cfg.max_steps_per_waypoint * course.K
-        self._proposal = self._propose()
+        self._proposal = yield from self._propose()
         return self._obs(), self._info_reset()
 
     def _pose(self) -> np.ndarray:
@@ -292,7 +321,7 @@ class SE3WaypointsEnv(gym.Env):
         return g
 
     def _propose(self):
-        """The generator's proposal from the current state to the target waypoint."""
+        """The generator's proposal from the current state to the target waypoint (a process step)."""
         s, k = self.sim.state(), self._target
         g0 = self._pose()
         u = self.units
@@ -305,7 +334,7 @@ class SE3WaypointsEnv(gym.Env):
                  _clamp_rates(dxiT, b1)]
         self._clamped = any(c for _, c in parts)
         bd = Boundary(torch.eye(4, dtype=_F64)[None], rel[None], *(x[None] for x, _ in parts))
-        return propose(self.gen, bd, self.W, refine=self.cfg.refine)
+        return (yield ("propose", bd))
 
     def _obs(self) -> np.ndarray:
         s, cfg = self.sim.state(), self.cfg
@@ -340,8 +369,8 @@ class SE3WaypointsEnv(gym.Env):
             raise ValueError(f"action out of range [-1, 1]: a[{i}] = {a[i]:.6g}")
         return a
 
-    def _fly(self, plan_poly) -> tuple[list, list]:
-        """Fly one planning-unit plan from the current pose; (logs, feasibility dicts)."""
+    def _fly(self, plan_poly):
+        """Fly one planning-unit plan from the current pose (a process step); (logs, feasibility dicts)."""
         g0 = self._pose()
         poly_si = self.units.poly_from_planning(plan_poly)
         if not bool(torch.isfinite(poly_si.normalized).all()):
@@ -349,12 +378,15 @@ class SE3WaypointsEnv(gym.Env):
         ref = reference_from_twist(poly_si, g0, self.cfg.plan_dt)
         R_plan = (g0 @ poly_si.poses(len(ref) - 1).numpy())[:, :3, :3]
         feas = feasibility(ref, R_plan, self.quad.params)
-        log = self.sim.fly(ref)
+        log = yield ("fly", ref)
         T_flown = self.units.time_to_planning(torch.tensor([log.t[-1] - log.t[0]], dtype=_F64))
         self._dxi_plan = plan_poly.twist(T_flown, order=1)[0].detach()  # planning units, as plan_poly
         return [log], [feas]
 
     def step(self, action):
+        return self._drive(self._step_process(action))
+
+    def _step_process(self, action):
         if self.course is None:
             raise RuntimeError("SE3WaypointsEnv.step() before reset()")
         if self.sim.crashed or self._target >= self.course.K or self._steps >= self._max_steps:
@@ -371,15 +403,15 @@ class SE3WaypointsEnv(gym.Env):
         try:
             poly = self._proposal.plan(dc, dtau)[0]
             if cfg.replan_fraction is not None:
-                lg, fs = self._fly(restrict(poly, cfg.replan_fraction))
+                lg, fs = yield from self._fly(restrict(poly, cfg.replan_fraction))
                 logs += lg
                 feas += fs
                 if not self.sim.crashed:
-                    self._proposal = self._propose()
+                    self._proposal = yield from self._propose()
                     clamped = clamped or self._clamped
                     poly = self._proposal.plan(dc, dtau)[0]
             if not self.sim.crashed:
-                lg, fs = self._fly(poly)
+                lg, fs = yield from self._fly(poly)
                 logs += lg
                 feas += fs
         except ValueError as exc:  # a plan the quadrotor cannot fly (singular, non-finite): a crash
@@ -398,7 +430,7 @@ class SE3WaypointsEnv(gym.Env):
         done = self._target >= self.course.K
         if crash_reason is None and not done:
             try:
-                self._proposal = self._propose()
+                self._proposal = yield from self._propose()
             except ValueError as exc:  # e.g. a state the generator cannot plan from: end, never raise
                 crash_reason = f"no plan from this state: {exc}"
                 terms["crash"] = -cfg.w_crash

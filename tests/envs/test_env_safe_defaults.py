@@ -166,7 +166,7 @@ def test_out_of_limit_twists_are_refused_and_clamps_reported(tiny):
     # a flown state beyond the limits: the proposal starts from it clamped, and says so
     g = env.course.start_pose()
     env.sim.reset(g[:3, 3], g[:3, :3], np.array([3.0, 0.0, 0.0]), np.zeros(3))
-    env._proposal = env._propose()
+    env._proposal = env._drive(env._propose())
     info = env.step(np.zeros(env.action_space.shape, dtype=np.float32))[4]
     assert info["clamped_twist"] is True
 

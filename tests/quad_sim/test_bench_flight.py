@@ -33,7 +33,17 @@ def test_flight_runner_tiny(tmp_path, capsys):
     # the realistic world costs tracking: drag, turbulence, noise, latency and parameter errors
     assert per["realistic"]["pd"]["figure_eight"]["rms_position_error"] > 10 * per["ideal"]["pd"]["figure_eight"]["rms_position_error"]
     assert "## Per physics preset" in md and "| realistic | preset | fast_circle |" in md
-    bt = data["batch"]
-    assert bt["n"] == 3 and bt["parity_max_position_diff"] < 1e-9 and bt["vehicle_s_per_wall_s"] > 0
-    assert bt["ratio_to_single"] == pytest.approx(bt["vehicle_s_per_wall_s"] / bt["single_real_time_factor"])
-    assert "## Batched simulator" in md
+    lt = data["loops"]
+    rows = {(r["loop"], r["vehicles"], r["physics_hz"], r["threads"]): r for r in lt["rows"]}
+    assert ("python", 1, 1000, 1) in rows and ("python", 3, 1000, 1) in rows
+    if lt["compiled_available"]:
+        assert {("compiled", 1, 1000, 1), ("compiled", 1, 500, 1), ("compiled", 3, 1000, 1),
+                ("compiled", 3, 1000, lt["cores"]), ("compiled", 3, 500, lt["cores"])} <= set(rows)
+    for key, r in rows.items():
+        assert r["vehicle_s_per_wall_s"] > 0 and r["ratio_to_python_single"] == pytest.approx(
+            r["vehicle_s_per_wall_s"] / rows["python", 1, 1000, 1]["vehicle_s_per_wall_s"])
+        if r["physics_hz"] == 1000:  # the same flights as the Python loop's
+            assert r["max_position_diff_to_python"] < 1e-9, key
+        else:
+            assert r["max_position_diff_to_python"] is None and r["rms_position_error_mm"] < 5, key
+    assert "## Flight loops" in md and "| compiled |" in md

@@ -73,3 +73,20 @@ def test_crash_then_refuse_until_reset(quad):
         sim.fly(refs.hover(T=0.5))
     sim.reset([0.0, 0.0, 1.0], np.eye(3), np.zeros(3), np.zeros(3))
     assert not sim.fly(refs.hover(T=0.5)).crashed
+
+
+def test_rendering_then_torch_dynamo_does_not_crash(tmp_path):
+    """Mesa's llvmpipe and triton both load an LLVM: a frame rendered before ``import torch._dynamo``
+    (what stable-baselines3 does when it builds a policy) used to kill the process (segfault)."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import quad_sim\nfrom quad_sim.reference import hover\ns = quad_sim.Simulator()\n"
+            "s.reset_to_reference(hover(T=0.1))\nassert s.render(32, 24).shape == (24, 32, 3)\n"
+            "import torch._dynamo\nprint('ok')")
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    env["MUJOCO_GL"] = "egl"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=300,
+                         env=env)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", (out.returncode, out.stderr[-2000:])
