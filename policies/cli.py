@@ -19,7 +19,10 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
     t.add_argument("--algo", choices=("ppo", "sac"), default="ppo", help="the algorithm")
     t.add_argument("--timesteps", type=int_range(1), default=10_000,
                    help="environment steps (segments) to train for (PPO rounds up to whole rollouts)")
-    t.add_argument("--n-envs", type=int_range(1, 256), default=1, help="parallel environments (SubprocVecEnv if > 1)")
+    t.add_argument("--n-envs", type=int_range(1, 256), default=1,
+                   help="parallel environments (lanes of one batched vector env; see --vec-env)")
+    t.add_argument("--vec-env", choices=("batched", "subproc"), default="batched",
+                   help="batched: one in-process vector env (batched proposals and flights); subproc: a process per env")
     t.add_argument("--seed", type=int_range(0), default=0, help="seed of the model and the training courses")
     t.add_argument("--generator", default="pretrained", help="pretrained | stage1 | stage2 | checkpoint path")
     t.add_argument("--n-waypoints", type=int_range(1, 64), default=None,
@@ -83,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
         if args.batch_size is not None:
             policy = dataclasses.replace(policy, ppo_batch_size=args.batch_size, sac_batch_size=args.batch_size)
         check_dir(args.out, force=args.force, what="run folder (--out)")
-        cfg = TrainConfig(algo=args.algo, timesteps=args.timesteps, n_envs=args.n_envs, seed=args.seed,
+        cfg = TrainConfig(algo=args.algo, timesteps=args.timesteps, n_envs=args.n_envs, vec_env=args.vec_env, seed=args.seed,
                           generator=args.generator, env=env, eval_freq=args.eval_freq,
                           n_eval_episodes=args.eval_episodes, checkpoint_freq=args.checkpoint_freq,
                           out_dir=args.out, progress_bar=not args.no_progress, init=args.init)

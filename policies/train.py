@@ -29,7 +29,11 @@ class TrainConfig:
     Attributes:
         algo: ``"ppo"`` or ``"sac"``.
         timesteps: environment steps (segments) to train for.
-        n_envs: parallel environments (``SubprocVecEnv`` if > 1, else in process).
+        n_envs: parallel environments (lanes of one batched vector env, or processes).
+        vec_env: ``"batched"`` (default): the lanes of one in-process
+            :class:`~se3gym.envs.vector.SE3WaypointsVectorEnv` (batched proposals and flights,
+            through :class:`~se3gym.envs.sb3.SB3VecEnv`); ``"subproc"``: one process per env
+            (``SubprocVecEnv`` if > 1).
         seed: seed of the model and of the training courses.
         generator: generator checkpoint name (``"pretrained"``, ``"stage1"``, ``"stage2"``) or path.
         env: ``WaypointsConfig`` overrides (field -> value).
@@ -46,6 +50,7 @@ class TrainConfig:
     algo: str = "ppo"
     timesteps: int = 10_000
     n_envs: int = 1
+    vec_env: str = "batched"
     seed: int = 0
     generator: str = "pretrained"
     env: dict = field(default_factory=dict)
@@ -69,6 +74,8 @@ class TrainConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 0:
                 raise ValueError(f"TrainConfig.{name} must be an int >= 0, got {v!r}")
+        if self.vec_env not in ("batched", "subproc"):
+            raise ValueError(f"TrainConfig.vec_env must be 'batched' or 'subproc', got {self.vec_env!r}")
         from se3gym.envs.waypoints import WaypointsConfig
 
         unknown = set(self.env) - {f.name for f in dataclasses.fields(WaypointsConfig)}
@@ -103,11 +110,23 @@ def worker_env(torch_threads: int | None = None, **kwargs):
 
 
 def make_envs(cfg: TrainConfig, n_envs: int, seed: int, monitor_dir: str | None = None):
-    """An SB3 VecEnv of ``n_envs`` monitored ``SE3Waypoints-v0`` envs (subprocesses if > 1); with
-    ``monitor_dir`` each env's episodes go to a CSV there."""
+    """An SB3 VecEnv of ``n_envs`` monitored ``SE3Waypoints-v0`` envs: the lanes of one batched
+    vector env (``cfg.vec_env == "batched"``) or subprocesses (if > 1); with ``monitor_dir`` the
+    episodes go to CSV there (one file for the batched env, one per process otherwise)."""
     from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
+    if cfg.vec_env == "batched":
+        import torch
+
+        from se3gym.envs.sb3 import SB3VecEnv
+
+        torch.set_num_threads(cfg.torch_threads)
+        venv = SB3VecEnv(n_envs, seed=seed, generator=str(cfg.generator), **cfg.env)
+        if monitor_dir is None:
+            return VecMonitor(venv)
+        Path(monitor_dir).mkdir(parents=True, exist_ok=True)
+        return VecMonitor(venv, filename=str(Path(monitor_dir) / "lanes"))
     kwargs = {"generator": str(cfg.generator), **cfg.env}
     if n_envs > 1:  # each worker process sets its own threads; in process, the caller's stand
         kwargs["torch_threads"] = cfg.torch_threads

@@ -129,13 +129,34 @@ class BatchSimulator:
             except (ValueError, RuntimeError) as exc:  # checked before any random draw: nothing consumed
                 return exc
 
+        logs: list = [None] * self.n
+        if self.loop == "compiled" and errors == "return" and self.threads > 1 and len(idx) > 1:
+            # a pipeline: each thread prepares its share of the vehicles (numpy, mostly under the GIL)
+            # and flies it (compiled, without the GIL), so one thread's flights overlap another's
+            # preparation. Each vehicle's draws come from its own generator: threads change nothing.
+            from quad_sim._loop import fly_many
+
+            def chunk(part):
+                prepared = [(i, prepare(i)) for i in part]
+                ok = [(i, p) for i, p in prepared if not isinstance(p, Exception)]
+                res = fly_many([self.sims[i] for i, _ in ok], [p for _, p in ok], self.controller, 1) if ok else []
+                return prepared, ok, res
+
+            parts = [list(a) for a in np.array_split(np.array(idx), min(self.threads, len(idx)))]
+            with ThreadPoolExecutor(len(parts)) as pool:
+                for prepared, ok, res in pool.map(chunk, parts):
+                    for i, p in prepared:
+                        if isinstance(p, Exception):
+                            logs[i] = p
+                    for (i, p), (L, saturated, n_done, k, reason, aero_log) in zip(ok, res):
+                        logs[i] = self.sims[i]._finish(p, L, saturated, n_done, k, reason, p.wind, aero_log)
+            return logs
         if self.loop == "compiled" and self.threads > 1 and len(idx) > 1:
             # each vehicle's draws come from its own generator: preparing in threads changes nothing
             with ThreadPoolExecutor(min(self.threads, len(idx))) as pool:
                 prepared = list(pool.map(prepare, idx))
         else:
             prepared = [prepare(i) for i in idx]
-        logs: list = [None] * self.n
         failed = [(i, p) for i, p in zip(idx, prepared) if isinstance(p, Exception)]
         if failed and errors == "raise":
             raise failed[0][1]

@@ -28,7 +28,8 @@ import numpy as np
 from quad_sim.model import GRAVITY
 from quad_sim.so3np import cross, vee
 
-__all__ = ["FlatState", "attitude_from_force", "attitude_jet", "flat_to_state", "reference_from_twist"]
+__all__ = ["FlatState", "attitude_from_force", "attitude_jet", "flat_to_state", "reference_from_twist",
+           "references_from_twists"]
 
 E3 = np.array([0.0, 0.0, 1.0])
 
@@ -192,39 +193,68 @@ def reference_from_twist(poly, g0, dt: float):
         ``FlatReference`` with x from the pose integration, x_dot .. x_ddddot = R u_0 .. R u_3 from the
         twist derivatives, and the heading of the body x axis (ψ, ψ_dot, ψ_ddot, unwrapped).
     """
+    if tuple(poly.shape) != ():
+        raise ValueError(f"poly must be a single (unbatched) trajectory, got batch shape {tuple(poly.shape)}")
+    return references_from_twists(poly.reshape(1), [g0], dt)[0]
+
+
+def references_from_twists(polys, g0s, dt: float, *, rotations: bool = False) -> list:
+    """:func:`reference_from_twist` for a batch: ``polys`` a (B,)-batched ``TwistPolynomial``
+    (durations may differ), ``g0s`` B start poses; one twist evaluation per derivative order for
+    the whole batch (each trajectory on its own grid, padded to the longest). Returns B references,
+    or with ``rotations`` B pairs (reference, (N, 3, 3) planned attitudes at its samples)."""
     import torch
 
     from quad_sim.reference import FlatReference
 
-    if tuple(poly.shape) != ():
-        raise ValueError(f"poly must be a single (unbatched) trajectory, got batch shape {tuple(poly.shape)}")
-    T = float(poly.T)
-    if not (math.isfinite(T) and T > 0 and dt > 0):
-        raise ValueError(f"need a duration T > 0 and dt > 0, got T={T}, dt={dt}")
-    g0 = np.asarray(g0.detach().cpu().numpy() if isinstance(g0, torch.Tensor) else g0, dtype=float)
-    if g0.shape != (4, 4) or not np.all(np.isfinite(g0)):
-        raise ValueError(f"g0 must be a finite (4, 4) pose, got shape {g0.shape}")
-    n = max(1, math.ceil(T / dt - 1e-9))
-    g = g0 @ poly.poses(n).detach().cpu().numpy().astype(float)  # (n+1, 4, 4) at t_j = j T/n
-    t = np.linspace(0.0, T, n + 1)
-    tt = torch.as_tensor(t, dtype=poly.dtype, device=poly.device)
-    xi = [poly.twist(tt, order=m).detach().cpu().numpy().astype(float) for m in range(4)]
+    if len(tuple(polys.shape)) != 1:
+        raise ValueError(f"polys must be a (B,)-batched trajectory, got batch shape {tuple(polys.shape)}")
+    B = polys.shape[0]
+    Ts = polys.T.detach().cpu().numpy().astype(float).reshape(B)
+    if len(g0s) != B:
+        raise ValueError(f"need {B} start poses, got {len(g0s)}")
+    G0 = []
+    for g0 in g0s:
+        g0 = np.asarray(g0.detach().cpu().numpy() if isinstance(g0, torch.Tensor) else g0, dtype=float)
+        if g0.shape != (4, 4) or not np.all(np.isfinite(g0)):
+            raise ValueError(f"g0 must be a finite (4, 4) pose, got shape {g0.shape}")
+        G0.append(g0)
+    if not (np.all(np.isfinite(Ts)) and np.all(Ts > 0) and dt > 0):
+        raise ValueError(f"need durations T > 0 and dt > 0, got T={Ts.tolist()}, dt={dt}")
+    ns = [max(1, math.ceil(T / dt - 1e-9)) for T in Ts]
+    M = max(ns) + 1
+    t = np.empty((B, M))
+    for i, (T, n) in enumerate(zip(Ts, ns)):  # each on its own grid; the padding repeats its end
+        t[i, : n + 1] = np.linspace(0.0, T, n + 1)
+        t[i, n + 1 :] = T
+    g = np.empty((B, M, 4, 4))
+    for i, n in enumerate(ns):
+        g[i, : n + 1] = G0[i] @ polys[i].poses(n).detach().cpu().numpy().astype(float)  # t_j = j T/n
+        g[i, n + 1 :] = g[i, n]
+    tt = torch.as_tensor(t, dtype=polys.dtype, device=polys.device)
+    xi = [polys.twist(tt, order=m).detach().cpu().numpy().astype(float) for m in range(4)]  # (B, M, 6)
     w_jet, v_jet = [x[..., :3] for x in xi], [x[..., 3:] for x in xi]
-    R = g[:, :3, :3]
+    R = g[..., :3, :3]
     u = _position_jets(w_jet, v_jet)
-    derivs = [np.einsum("nij,nj->ni", R, uk) for uk in u]
+    derivs = [np.einsum("...ij,...j->...i", R, uk) for uk in u]
     # heading of b1 = R e1 and its derivatives, b1_dot = R (ω × e1), b1_ddot = R (ω_dot × e1 + ω × (ω × e1))
     e1 = np.broadcast_to(np.array([1.0, 0.0, 0.0]), w_jet[0].shape)
     we1 = cross(w_jet[0], e1)
-    b1, b1d = R[:, :, 0], np.einsum("nij,nj->ni", R, we1)
-    b1dd = np.einsum("nij,nj->ni", R, cross(w_jet[1], e1) + cross(w_jet[0], we1))
-    nrm = b1[:, 0] ** 2 + b1[:, 1] ** 2
+    b1, b1d = R[..., :, 0], np.einsum("...ij,...j->...i", R, we1)
+    b1dd = np.einsum("...ij,...j->...i", R, cross(w_jet[1], e1) + cross(w_jet[0], we1))
+    nrm = b1[..., 0] ** 2 + b1[..., 1] ** 2
     if np.any(nrm < 1e-12):
         raise ValueError("the body x axis points straight up or down somewhere: the heading is undefined")
-    num = b1[:, 0] * b1d[:, 1] - b1[:, 1] * b1d[:, 0]
-    num_dot = b1[:, 0] * b1dd[:, 1] - b1[:, 1] * b1dd[:, 0]
-    nrm_dot = 2.0 * (b1[:, 0] * b1d[:, 0] + b1[:, 1] * b1d[:, 1])
-    yaw = np.unwrap(np.arctan2(b1[:, 1], b1[:, 0]))
+    num = b1[..., 0] * b1d[..., 1] - b1[..., 1] * b1d[..., 0]
+    num_dot = b1[..., 0] * b1dd[..., 1] - b1[..., 1] * b1dd[..., 0]
+    nrm_dot = 2.0 * (b1[..., 0] * b1d[..., 0] + b1[..., 1] * b1d[..., 1])
+    yaw = np.unwrap(np.arctan2(b1[..., 1], b1[..., 0]), axis=-1)
     yaw_dot = num / nrm
     yaw_ddot = (num_dot * nrm - num * nrm_dot) / nrm**2
-    return FlatReference(t, g[:, :3, 3], *derivs, yaw, yaw_dot, yaw_ddot)
+    out = []
+    for i, n in enumerate(ns):
+        k = slice(0, n + 1)
+        ref = FlatReference(t[i, k], g[i, k, :3, 3], *(d[i, k] for d in derivs), yaw[i, k], yaw_dot[i, k],
+                            yaw_ddot[i, k])
+        out.append((ref, g[i, k, :3, :3].copy()) if rotations else ref)
+    return out

@@ -67,6 +67,11 @@ def _check_loop(loop: str | None, controller: GeometricController | None = None)
     return loop
 
 
+def _copy_dicts(d: dict) -> dict:
+    """A copy of nested dicts (their other values are immutable: numbers, strings, tuples, None)."""
+    return {k: _copy_dicts(v) if isinstance(v, dict) else (list(v) if isinstance(v, list) else v) for k, v in d.items()}
+
+
 def _tuple3(v, name: str) -> tuple[float, float, float]:
     a = np.broadcast_to(np.asarray(v, dtype=float), (3,))
     if not np.all(np.isfinite(a)):
@@ -487,7 +492,7 @@ class Simulator:
     def _finish(self, p, L, saturated, n_done: int, k: int, crash_reason, wind_log, aero_log) -> FlightLog:
         """Close a flight of ``_prepare``'s ``p`` after sample ``k``: the simulator's clock and crash
         state, and the log of the first ``n_done`` samples."""
-        sim, sp, t, ref = self.sim, self.sim.params, p.t, p.ref
+        t, ref = p.t, p.ref
         crashed = crash_reason is not None
         self.crash_reason = crash_reason
         self.time = float(t[k])
@@ -499,10 +504,19 @@ class Simulator:
             crashed=crashed, crash_reason=crash_reason, crash_time=float(t[k]) if crashed else None,
             wind=None if wind_log is None else wind_log[keep], aero_force=None if aero_log is None else aero_log[keep],
             dt_control=self.dt_control,
-            meta={"model": sim.source, "disturbance": asdict(self.disturbance),
-                  "controller": asdict(self.controller.config), "physics_timestep": sim.timestep,
-                  "rotor_xy": sp.rotor_xy},
+            meta=self._meta(),
         )
+
+    def _meta(self) -> dict:
+        """A flight log's ``meta`` (the dataclass conversions are cached: they cost more than a
+        short compiled flight)."""
+        key = (self.disturbance, self.controller.config)
+        if getattr(self, "_meta_key", None) != key:
+            self._meta_key = key
+            self._meta_cache = {"model": self.sim.source, "disturbance": asdict(self.disturbance),
+                                "controller": asdict(self.controller.config), "physics_timestep": self.sim.timestep,
+                                "rotor_xy": self.sim.params.rotor_xy}
+        return _copy_dicts(self._meta_cache)
 
     def open_loop(self, rotor_speed_cmd) -> dict[str, np.ndarray]:
         """Fly rotor-speed commands without the controller: an interface to compare the dynamics

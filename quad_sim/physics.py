@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from scipy.linalg import expm, solve_continuous_lyapunov
@@ -160,6 +161,26 @@ def _shaping(T: float, axis: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return A, B, C / math.sqrt(var)
 
 
+@lru_cache(maxsize=64)
+def _discrete_filter(T: float, axis: int, dt: float):
+    """(Ad, Lq, C, Lp) of the unit-variance Dryden shaping filter of ``axis`` sampled every ``dt``:
+    ``x+ = Ad x + Lq z`` (exact discretisation, Van Loan), output ``C x``, stationary covariance
+    ``Lp Lp^T`` (cached: every reset of every vehicle uses the same few)."""
+    A, B, C = _shaping(T, axis)
+    n = A.shape[0]
+    M = np.zeros((2 * n, 2 * n))
+    M[:n, :n], M[:n, n:], M[n:, n:] = -A, B @ B.T, A.T
+    E = expm(M * dt)
+    Ad = E[n:, n:].T
+    Qd = Ad @ E[:n, n:]
+    Lq = np.linalg.cholesky(0.5 * (Qd + Qd.T) + 1e-300 * np.eye(n))
+    P = solve_continuous_lyapunov(A, -B @ B.T)
+    Lp = np.linalg.cholesky(P + 1e-300 * np.eye(n))
+    for a in (Ad, Lq, C, Lp):
+        a.setflags(write=False)
+    return Ad, Lq, C, Lp
+
+
 @dataclass(frozen=True, kw_only=True)
 class Gusts:
     """Discrete 1-cosine gusts: onsets as a Poisson process, each ``a (1 - cos(2 pi s / d)) / 2``
@@ -226,17 +247,8 @@ class WindProcess:
                 if tb.sigma[axis] == 0:
                     self._filters.append(None)
                     continue
-                A, B, C = _shaping(tb.length[axis] / tb.airspeed, axis)
-                n = A.shape[0]
-                # exact discretisation (Van Loan): x+ = Ad x + w, w ~ N(0, Qd)
-                M = np.zeros((2 * n, 2 * n))
-                M[:n, :n], M[:n, n:], M[n:, n:] = -A, B @ B.T, A.T
-                E = expm(M * self.dt)
-                Ad = E[n:, n:].T
-                Qd = Ad @ E[:n, n:]
-                Lq = np.linalg.cholesky(0.5 * (Qd + Qd.T) + 1e-300 * np.eye(n))
-                P = solve_continuous_lyapunov(A, -B @ B.T)
-                x0 = np.linalg.cholesky(P + 1e-300 * np.eye(n)) @ self.rng.standard_normal(n)  # stationary start
+                Ad, Lq, C, Lp = _discrete_filter(tb.length[axis] / tb.airspeed, axis, self.dt)
+                x0 = Lp @ self.rng.standard_normal(Ad.shape[0])  # stationary start
                 self._filters.append([Ad, Lq, C * tb.sigma[axis], x0])
         self._gusts: list[tuple[float, float, np.ndarray]] = []  # (onset, duration, peak vector)
         self._next_gust = self._draw_onset(0.0)

@@ -4,8 +4,9 @@
 builds :class:`SE3WaypointsVectorEnv`. It holds N :class:`~se3gym.envs.waypoints.SE3WaypointsEnv`
 lanes (the same episode logic, line for line: each lane's reset and step are the processes the
 single env runs) and serves their requests in batches: every proposal the lanes need in a step is
-one generator call, every flight one :class:`quad_sim.BatchSimulator` flight (compiled closed loop,
-vehicles split over threads). A lane's episode is therefore the single env's with the same seed
+one generator call, every flat reference one twist evaluation per derivative order
+(:func:`quad_sim.flatness.references_from_twists`), every flight one
+:class:`quad_sim.BatchSimulator` flight (compiled closed loop, vehicles split over threads). A lane's episode is therefore the single env's with the same seed
 (tested against ``gymnasium.vector.SyncVectorEnv``), up to the rounding of batched linear algebra.
 
 Autoreset follows Gymnasium 1.x (``metadata["autoreset_mode"]``): ``NEXT_STEP`` (the default, as
@@ -25,21 +26,27 @@ from gymnasium.vector.utils import batch_space
 
 import quad_sim
 from quad_sim.batch import BatchSimulator
+from quad_sim.flatness import references_from_twists
 from se3gym.envs.segment import propose, resolve_generator
 from se3gym.envs.waypoints import SE3WaypointsEnv, WaypointsConfig
 from se3gym.generator.plan import Proposal
-from se3gym.trajectory import Boundary
+from se3gym.trajectory import Boundary, TwistPolynomial
 
 __all__ = ["SE3WaypointsVectorEnv", "lane_info"]
 
 
+_FIELDS = ("g0", "gT", "xi0", "xiT", "dxi0", "dxiT")
+
+
 def _cat_boundaries(bds: list[Boundary]) -> Boundary:
-    fields = ("g0", "gT", "xi0", "xiT", "dxi0", "dxiT")
-    return Boundary._trusted(*(torch.cat([getattr(b, f) for b in bds]) for f in fields))
+    return Boundary._trusted(*(torch.cat([getattr(b, f) for b in bds]) for f in _FIELDS))
 
 
 def _split_proposal(p: Proposal, n: int) -> list[Proposal]:
-    return [Proposal(p.gen, p.c[i : i + 1], p.tau[i : i + 1], p.boundary[i : i + 1], p.log_g[i : i + 1], None)
+    """The (1,)-batched proposals of a (n,)-batched one (its boundary was checked when it was made)."""
+    bd = p.boundary
+    return [Proposal(p.gen, p.c[i : i + 1], p.tau[i : i + 1],
+                     Boundary._trusted(*(getattr(bd, f)[i : i + 1] for f in _FIELDS)), p.log_g[i : i + 1], None)
             for i in range(n)]
 
 
@@ -98,13 +105,26 @@ class SE3WaypointsVectorEnv(VectorEnv):
             p = propose(self.gen, bd, self.W.expand(len(reqs), 6, 6), refine=self.cfg.refine)
             return {i: q for (i, _), q in zip(reqs, _split_proposal(p, len(reqs)))}
         except ValueError:  # some lane's problem is refused: serve each alone, so only it gets the error
-            out = {}
-            for i, b in reqs:
-                try:
-                    out[i] = self.envs[i]._serve("propose", b)
-                except ValueError as exc:
-                    out[i] = exc
-            return out
+            return self._serve_each("propose", reqs)
+
+    def _serve_references(self, reqs: list[tuple[int, Any]]) -> dict[int, Any]:
+        if not reqs:
+            return {}
+        try:
+            polys = TwistPolynomial.cat([p.reshape(1) for _, (p, _) in reqs])
+            refs = references_from_twists(polys, [g0 for _, (_, g0) in reqs], self.cfg.plan_dt, rotations=True)
+            return {i: r for (i, _), r in zip(reqs, refs)}
+        except ValueError:  # some lane's plan is refused: serve each alone, so only it gets the error
+            return self._serve_each("reference", reqs)
+
+    def _serve_each(self, kind: str, reqs) -> dict[int, Any]:
+        out = {}
+        for i, payload in reqs:
+            try:
+                out[i] = self.envs[i]._serve(kind, payload)
+            except ValueError as exc:
+                out[i] = exc
+        return out
 
     def _serve_flights(self, reqs: list[tuple[int, Any]]) -> dict[int, Any]:
         if not reqs:
@@ -121,10 +141,11 @@ class SE3WaypointsVectorEnv(VectorEnv):
         for i, proc in procs.items():
             self._advance(i, proc, None, None, pending, done, first=True)
         while pending:
-            by_kind = {"propose": [], "fly": []}
+            by_kind = {"propose": [], "reference": [], "fly": []}
             for i, (kind, payload, _) in pending.items():
                 by_kind[kind].append((i, payload))
-            results = {**self._serve_proposals(by_kind["propose"]), **self._serve_flights(by_kind["fly"])}
+            results = {**self._serve_proposals(by_kind["propose"]), **self._serve_references(by_kind["reference"]),
+                       **self._serve_flights(by_kind["fly"])}
             current, pending = pending, {}
             for i, (_, _, proc) in current.items():
                 r = results[i]

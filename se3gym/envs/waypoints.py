@@ -14,7 +14,7 @@ import torch
 from gymnasium import spaces
 
 import quad_sim
-from quad_sim.flatness import reference_from_twist
+from quad_sim.flatness import references_from_twists
 from quad_sim.flight import concatenate_logs
 from se3gym.envs.course import Course, check_random_course, check_twist_limits, pass_through_twists, random_course
 from se3gym.envs.segment import feasibility, propose, resolve_generator
@@ -275,7 +275,8 @@ class SE3WaypointsEnv(gym.Env):
 
     # --- the episode as processes -------------------------------------------------------------
     # reset and step are written as generators that yield what they need from the outside world:
-    # ("propose", Boundary) for the generator's proposal and ("fly", FlatReference) for a flight.
+    # ("propose", Boundary) for the generator's proposal, ("reference", (SI plan, start pose)) for
+    # its flat reference and planned attitudes, and ("fly", FlatReference) for a flight.
     # The single env serves each request at once (_drive); the vector env
     # (se3gym.envs.vector) runs N of them in lock-step and serves their requests in batches (one
     # generator call, one BatchSimulator flight), so both share every line of the episode logic.
@@ -284,6 +285,9 @@ class SE3WaypointsEnv(gym.Env):
             return propose(self.gen, payload, self.W, refine=self.cfg.refine)
         if kind == "fly":
             return self.sim.fly(payload)
+        if kind == "reference":
+            poly, g0 = payload
+            return references_from_twists(poly.reshape(1), [g0], self.cfg.plan_dt, rotations=True)[0]
         raise AssertionError(kind)
 
     def _drive(self, proc):
@@ -375,8 +379,7 @@ class SE3WaypointsEnv(gym.Env):
         poly_si = self.units.poly_from_planning(plan_poly)
         if not bool(torch.isfinite(poly_si.normalized).all()):
             raise ValueError("the plan has non-finite coefficients")
-        ref = reference_from_twist(poly_si, g0, self.cfg.plan_dt)
-        R_plan = (g0 @ poly_si.poses(len(ref) - 1).numpy())[:, :3, :3]
+        ref, R_plan = yield ("reference", (poly_si, g0))
         feas = feasibility(ref, R_plan, self.quad.params)
         log = yield ("fly", ref)
         T_flown = self.units.time_to_planning(torch.tensor([log.t[-1] - log.t[0]], dtype=_F64))

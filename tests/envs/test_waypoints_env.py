@@ -240,10 +240,17 @@ def test_bench_env_reports_steps_per_second(ckpt, tmp_path, capsys):
 
     from se3gym.cli import main
 
-    assert main(["bench", "env", "--generator", str(ckpt), "--steps", "3", "--out", str(tmp_path)]) == 0
+    assert main(["bench", "env", "--generator", str(ckpt), "--steps", "3", "--num-envs", "3", "--vector-steps", "2",
+                 "--out", str(tmp_path)]) == 0
     r = json.loads((tmp_path / "env.json").read_text())
     assert r["steps"] == 3 and r["steps_per_s"] > 0 and r["sim_s_per_wall_s"] > 0
-    assert "steps/s" in (tmp_path / "env.md").read_text()
+    assert set(r["tasks"]) == {"gentle", "agile"} and r["tasks"]["agile"]["config"]["physics"] == "realistic"
+    for task in r["tasks"].values():
+        v = task["vector"]
+        assert v["num_envs"] == 3 and v["segments"] == 6 and v["steps_per_s"] > 0
+        assert v["ratio_to_single"] == pytest.approx(v["steps_per_s"] / task["single"]["steps_per_s"])
+    md = (tmp_path / "env.md").read_text()
+    assert "segments/s" in md and "| agile | vector | 3 |" in md
 
 
 def test_plan_reaches_a_pure_translation_waypoint_in_one_segment(tiny):
