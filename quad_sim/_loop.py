@@ -448,6 +448,105 @@ if _NUMBA:
                 x[i] = xn[i]
 
     @njit
+    def _cross(a0, a1, a2, b0, b1, b2):
+        return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+
+    @njit
+    def _unit_jet3(F, F1, F2, u, u1, u2):
+        """quad_sim.flatness._unit_jet for one sample (3-vectors in, written to u, u1, u2)."""
+        n = math.sqrt(F[0] * F[0] + F[1] * F[1] + F[2] * F[2])
+        for i in range(3):
+            u[i] = F[i] / n
+        n1 = u[0] * F1[0] + u[1] * F1[1] + u[2] * F1[2]
+        for i in range(3):
+            u1[i] = (F1[i] - n1 * u[i]) / n
+        n2 = (u1[0] * F1[0] + u1[1] * F1[1] + u1[2] * F1[2]) + (u[0] * F2[0] + u[1] * F2[1] + u[2] * F2[2])
+        for i in range(3):
+            u2[i] = (F2[i] - n2 * u[i] - 2.0 * n1 * u1[i]) / n
+
+    @njit
+    def flat_state(a, j, s, yaw, yd, ydd, mass, g, J, R, W, WD, thrust, M, F):
+        """quad_sim.flatness.flat_to_state for N samples (its formulas, per sample): inputs a, j, s
+        (N, 3), yaw, yd, ydd (N,); J (3, 3); outputs R (N, 3, 3), W, WD, M, F (N, 3), thrust (N,)."""
+        Fv, F1, F2 = np.empty(3), np.empty(3), np.empty(3)
+        b3, b31, b32 = np.empty(3), np.empty(3), np.empty(3)
+        w, w1, w2 = np.empty(3), np.empty(3), np.empty(3)
+        b2, b21, b22 = np.empty(3), np.empty(3), np.empty(3)
+        R1, R2 = np.empty((3, 3)), np.empty((3, 3))
+        for k in range(a.shape[0]):
+            for i in range(3):
+                Fv[i] = mass * (a[k, i] + g * (1.0 if i == 2 else 0.0))
+                F1[i] = mass * j[k, i]
+                F2[i] = mass * s[k, i]
+                F[k, i] = Fv[i]
+            _unit_jet3(Fv, F1, F2, b3, b31, b32)
+            c0, c1 = math.cos(yaw[k]), math.sin(yaw[k])
+            # heading jet: c = (c0, c1, 0), c' = yd (-c1, c0, 0), c'' = ydd (-c1, c0, 0) - yd^2 c
+            p0, p1 = -c1, c0
+            d0, d1 = yd[k] * p0, yd[k] * p1
+            e0, e1 = ydd[k] * p0 - yd[k] * yd[k] * c0, ydd[k] * p1 - yd[k] * yd[k] * c1
+            x = _cross(b3[0], b3[1], b3[2], c0, c1, 0.0)
+            w[0], w[1], w[2] = x
+            xa = _cross(b31[0], b31[1], b31[2], c0, c1, 0.0)
+            xb = _cross(b3[0], b3[1], b3[2], d0, d1, 0.0)
+            for i in range(3):
+                w1[i] = xa[i] + xb[i]
+            xa = _cross(b32[0], b32[1], b32[2], c0, c1, 0.0)
+            xb = _cross(b31[0], b31[1], b31[2], d0, d1, 0.0)
+            xc = _cross(b3[0], b3[1], b3[2], e0, e1, 0.0)
+            for i in range(3):
+                w2[i] = xa[i] + 2.0 * xb[i] + xc[i]
+            _unit_jet3(w, w1, w2, b2, b21, b22)
+            b1 = _cross(b2[0], b2[1], b2[2], b3[0], b3[1], b3[2])
+            xa = _cross(b21[0], b21[1], b21[2], b3[0], b3[1], b3[2])
+            xb = _cross(b2[0], b2[1], b2[2], b31[0], b31[1], b31[2])
+            b11 = (xa[0] + xb[0], xa[1] + xb[1], xa[2] + xb[2])
+            xa = _cross(b22[0], b22[1], b22[2], b3[0], b3[1], b3[2])
+            xb = _cross(b21[0], b21[1], b21[2], b31[0], b31[1], b31[2])
+            xc = _cross(b2[0], b2[1], b2[2], b32[0], b32[1], b32[2])
+            b12 = (xa[0] + 2.0 * xb[0] + xc[0], xa[1] + 2.0 * xb[1] + xc[1], xa[2] + 2.0 * xb[2] + xc[2])
+            for i in range(3):
+                R[k, i, 0], R[k, i, 1], R[k, i, 2] = b1[i], b2[i], b3[i]
+                R1[i, 0], R1[i, 1], R1[i, 2] = b11[i], b21[i], b31[i]
+                R2[i, 0], R2[i, 1], R2[i, 2] = b12[i], b22[i], b32[i]
+            # omega = vee(R^T R1), omega_dot = vee(R^T R2); vee(S) = 0.5 (S21 - S12, S02 - S20, S10 - S01)
+            for out, Q in ((W, R1), (WD, R2)):
+                S = np.empty((3, 3))
+                for r in range(3):
+                    for c in range(3):
+                        S[r, c] = R[k, 0, r] * Q[0, c] + R[k, 1, r] * Q[1, c] + R[k, 2, r] * Q[2, c]
+                out[k, 0] = 0.5 * (S[2, 1] - S[1, 2])
+                out[k, 1] = 0.5 * (S[0, 2] - S[2, 0])
+                out[k, 2] = 0.5 * (S[1, 0] - S[0, 1])
+            Jw = np.empty(3)
+            for i in range(3):
+                Jw[i] = W[k, 0] * J[i, 0] + W[k, 1] * J[i, 1] + W[k, 2] * J[i, 2]
+            cx = _cross(W[k, 0], W[k, 1], W[k, 2], Jw[0], Jw[1], Jw[2])
+            for i in range(3):
+                M[k, i] = (WD[k, 0] * J[i, 0] + WD[k, 1] * J[i, 1] + WD[k, 2] * J[i, 2]) + cx[i]
+            thrust[k] = Fv[0] * R[k, 0, 2] + Fv[1] * R[k, 1, 2] + Fv[2] * R[k, 2, 2]
+
+    @njit
+    def hermite_resample(t, Y, dY, hermite, tq, out):
+        """quad_sim.reference._hermite / _linear for all columns of Y (N, C) at once: column c is
+        cubic Hermite with slopes dY[:, c] where hermite[c], else linear; out (M, C)."""
+        N, C = Y.shape
+        for m in range(tq.shape[0]):
+            i = np.searchsorted(t, tq[m], side="right") - 1
+            i = min(max(i, 0), N - 2)
+            h = t[i + 1] - t[i]
+            s = (tq[m] - t[i]) / h
+            sl = (tq[m] - t[i]) / (t[i + 1] - t[i])
+            s2 = s * s
+            s3 = s * s * s
+            a0, a1, a2, a3 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s, -2 * s3 + 3 * s2, s3 - s2
+            for c in range(C):
+                if hermite[c]:
+                    out[m, c] = a0 * Y[i, c] + a1 * h * dY[i, c] + a2 * Y[i + 1, c] + a3 * h * dY[i + 1, c]
+                else:
+                    out[m, c] = (1 - sl) * Y[i, c] + sl * Y[i + 1, c]
+
+    @njit
     def _fly_range(lo, hi, fns, addr, act, wn, C, G, mats, veh, ref, noise, wind, hist, state, L, out):
         for j in range(lo, hi):
             _fly_one(fns, addr[j], act[j], wn, C, G, mats, veh[j], ref[j], noise[j], wind[j], hist[j], state[j],

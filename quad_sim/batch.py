@@ -142,8 +142,9 @@ class BatchSimulator:
                 res = fly_many([self.sims[i] for i, _ in ok], [p for _, p in ok], self.controller, 1) if ok else []
                 return prepared, ok, res
 
-            parts = [list(a) for a in np.array_split(np.array(idx), min(self.threads, len(idx)))]
-            with ThreadPoolExecutor(len(parts)) as pool:
+            # a few chunks per thread, so that flights start while other chunks are still prepared
+            parts = [list(a) for a in np.array_split(np.array(idx), min(4 * self.threads, len(idx)))]
+            with ThreadPoolExecutor(min(self.threads, len(parts))) as pool:
                 for prepared, ok, res in pool.map(chunk, parts):
                     for i, p in prepared:
                         if isinstance(p, Exception):

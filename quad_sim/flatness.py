@@ -150,6 +150,14 @@ def flat_to_state(x_ddot, x_dddot, x_ddddot, yaw, yaw_dot, yaw_ddot, mass: float
     a = np.asarray(x_ddot, dtype=float)
     J = np.asarray(inertia, dtype=float)
     J = np.diag(J) if J.shape == (3,) else J
+    if _flat_kernel is not None and a.ndim == 2 and a.shape[0] >= 8:  # per sample, compiled (tested equal)
+        n = a.shape[0]
+        args = [np.ascontiguousarray(np.broadcast_to(np.asarray(v, dtype=float), shape)) for v, shape in (
+            (a, (n, 3)), (x_dddot, (n, 3)), (x_ddddot, (n, 3)), (yaw, (n,)), (yaw_dot, (n,)), (yaw_ddot, (n,)))]
+        R, W, WD, M, F = np.empty((n, 3, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+        thrust = np.empty(n)
+        _flat_kernel(*args, float(mass), GRAVITY, np.ascontiguousarray(J), R, W, WD, thrust, M, F)
+        return FlatState(R=R, omega=W, omega_dot=WD, thrust=thrust, moment=M, force=F)
     F = mass * (a + GRAVITY * E3)
     R, R1, R2 = attitude_jet(F, mass * np.asarray(x_dddot, float), mass * np.asarray(x_ddddot, float),
                              np.asarray(yaw, float), np.asarray(yaw_dot, float), np.asarray(yaw_ddot, float))
@@ -160,6 +168,15 @@ def flat_to_state(x_ddot, x_dddot, x_ddddot, yaw, yaw_dot, yaw_ddot, mass: float
     moment = omega_dot @ J.T + cross(omega, Jw)
     thrust = np.sum(F * R[..., :, 2], -1)
     return FlatState(R=R, omega=omega, omega_dot=omega_dot, thrust=thrust, moment=moment, force=F)
+
+
+def _compiled_flat_state():
+    from quad_sim import _loop
+
+    return _loop.flat_state if _loop._NUMBA else None
+
+
+_flat_kernel = _compiled_flat_state()
 
 
 def _position_jets(omega_jet: list[np.ndarray], v_jet: list[np.ndarray]) -> list[np.ndarray]:

@@ -30,6 +30,18 @@ def _hermite(t: np.ndarray, y: np.ndarray, dy: np.ndarray, tq: np.ndarray) -> np
             + (-2 * s3 + 3 * s2) * y[i + 1] + (s3 - s2) * h * dy[i + 1])
 
 
+def _compiled_resample():
+    from quad_sim import _loop
+
+    return _loop.hermite_resample if _loop._NUMBA else None
+
+
+#: Columns of a packed reference (x, x_dot, x_ddot, x_dddot, x_ddddot, yaw, yaw_dot, yaw_ddot):
+#: cubic Hermite where the next derivative is there, linear for the last of each chain.
+_HERMITE_COLUMNS = np.array([True] * 12 + [False] * 3 + [True, True, False])
+_resample_kernel = _compiled_resample()
+
+
 def _linear(t: np.ndarray, y: np.ndarray, tq: np.ndarray) -> np.ndarray:
     i = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, len(t) - 2)
     s = ((tq - t[i]) / (t[i + 1] - t[i])).reshape((-1,) + (1,) * (y.ndim - 1))
@@ -97,6 +109,14 @@ class FlatReference:
         tol = 1e-9 * max(1.0, abs(self.t[-1]))
         if tq.min() < self.t[0] - tol or tq.max() > self.t[-1] + tol:
             raise ValueError(f"t_new must lie in [{self.t[0]}, {self.t[-1]}], got [{tq.min()}, {tq.max()}]")
+        if _resample_kernel is not None:  # the same formulas for all 18 columns in one compiled pass
+            Y = np.concatenate([getattr(self, n).reshape(len(self.t), -1) for n in _VEC + _SCAL], axis=1)
+            dY = np.concatenate([getattr(self, n).reshape(len(self.t), -1) for n in _VEC[1:]]
+                                + [np.zeros((len(self.t), 3)), self.yaw_dot[:, None], self.yaw_ddot[:, None],
+                                   np.zeros((len(self.t), 1))], axis=1)
+            out = np.empty((tq.shape[0], 18))
+            _resample_kernel(self.t, Y, dY, _HERMITE_COLUMNS, tq, out)
+            return FlatReference(tq, *(out[:, 3 * k : 3 * k + 3] for k in range(5)), out[:, 15], out[:, 16], out[:, 17])
         out = {"t": tq}
         chain = _VEC + (None,)
         for a, b in zip(chain[:-1], chain[1:]):

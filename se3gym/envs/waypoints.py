@@ -337,7 +337,9 @@ class SE3WaypointsEnv(gym.Env):
         parts = [_clamp_rates(xi0, b0), _clamp_rates(xiT, b0), _clamp_rates(self._dxi_plan, b1),
                  _clamp_rates(dxiT, b1)]
         self._clamped = any(c for _, c in parts)
-        bd = Boundary(torch.eye(4, dtype=_F64)[None], rel[None], *(x[None] for x, _ in parts))
+        # unchecked here: the generator's propose checks the (batched) boundary, and a bad one
+        # (a non-finite flown state) comes back as its ValueError
+        bd = Boundary._trusted(torch.eye(4, dtype=_F64)[None], rel[None], *(x[None] for x, _ in parts))
         return (yield ("propose", bd))
 
     def _obs(self) -> np.ndarray:
@@ -421,7 +423,7 @@ class SE3WaypointsEnv(gym.Env):
             crash_reason = f"infeasible plan: {exc}"
         if self.sim.crashed:
             crash_reason = self.sim.crash_reason
-        log = concatenate_logs(logs) if logs else None
+        log = (logs[0] if len(logs) == 1 else concatenate_logs(logs)) if logs else None
         if log is not None:
             self._logs.append(log)
         x_after = log.position[-1] if log is not None else x_before

@@ -137,3 +137,30 @@ def test_a_controller_subclass_is_flown_by_the_python_loop():
     assert quad_sim.Simulator(QUAD).loop == "compiled"
     with pytest.raises(ValueError, match="overrides it"):
         quad_sim.Simulator(QUAD, Custom(QUAD.params), loop="compiled")
+
+
+def test_compiled_resample_equals_the_numpy_formulas(monkeypatch):
+    from quad_sim import reference as R
+
+    ref = circle(radius=0.7, period=2.0, laps=0.5)  # heading along the velocity: every column moves
+    tq = ref.t[0] + np.linspace(0.0, ref.duration, 257)
+    fast = ref.resample(tq)
+    monkeypatch.setattr(R, "_resample_kernel", None)
+    slow = ref.resample(tq)
+    for name in ("x", "x_dot", "x_ddot", "x_dddot", "x_ddddot", "yaw", "yaw_dot", "yaw_ddot"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name), err_msg=name)
+
+
+def test_compiled_flat_to_state_equals_the_numpy_formulas(monkeypatch):
+    from quad_sim import flatness as FL
+
+    rng = np.random.default_rng(4)
+    n = 50  # random jets (accelerations away from free fall) and headings: every term of the formulas
+    args = (rng.normal(size=(n, 3)) * 3, rng.normal(size=(n, 3)) * 20, rng.normal(size=(n, 3)) * 200,
+            rng.uniform(-3, 3, n), rng.normal(size=n) * 2, rng.normal(size=n) * 10)
+    J = np.array([[2.0e-5, 1e-7, 0.0], [1e-7, 2.1e-5, 0.0], [0.0, 0.0, 3.2e-5]])
+    fast = FL.flat_to_state(*args, 0.04, J)
+    monkeypatch.setattr(FL, "_flat_kernel", None)
+    slow = FL.flat_to_state(*args, 0.04, J)
+    for name in ("R", "omega", "omega_dot", "thrust", "moment", "force"):
+        np.testing.assert_allclose(getattr(fast, name), getattr(slow, name), rtol=1e-12, atol=1e-12, err_msg=name)
