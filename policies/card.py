@@ -26,11 +26,25 @@ def card_markdown(model_name: str, train: dict, ev: dict, num_timesteps: int | N
     from se3gym.results import markdown_table
 
     t, p = train["train"], train["policy"]
-    if "comparison" not in ev:
+    presets = ev.get("presets") or {"(env default)": {"summaries": ev["summaries"], "comparison": ev.get("comparison")}}
+    if any(not res.get("comparison") for res in presets.values()):
         raise ValueError("the evaluation has no trained policy in it (run 'se3gym rl eval --policy ...')")
-    c = ev["comparison"]
-    rows = [[name] + [f"{s[m]['mean']:.4g} ± {s[m]['ci95']:.2g}" for m in METRICS]
-            for name, s in ev["summaries"].items()]
+    ev_lines = []
+    for name, res in presets.items():
+        c = res["comparison"]
+        rows = [[pol] + [f"{s[m]['mean']:.4g} ± {s[m]['ci95']:.2g}" for m in METRICS] for pol, s in res["summaries"].items()]
+        ev_lines += [f"### `{name}`", "", markdown_table(["policy"] + list(METRICS), rows), ""]
+        if "paired" in c:
+            prow = [[m, q["zero"], q["trained"], f"{q['diff']:+.4g} ± {q['ci95']:.2g}"] for m, q in c["paired"].items()]
+            ev_lines += [markdown_table(["metric", "zero residual", "trained", "paired diff"], prow), "",
+                         f"User-facing gain: **{'yes' if c['user_gain'] else 'no'}** "
+                         f"({', '.join(k for k, v in c['gains'].items() if v) or 'none'}); no significant loss: "
+                         f"**{'yes' if c['no_loss'] else 'no'}**.", ""]
+        else:
+            ev_lines += [f"Paired return difference (trained − zero residual): **{c['return_diff_mean']:.4g} ± "
+                         f"{c['return_diff_ci95']:.2g}**; success rate {c['success_zero']:.2f} → "
+                         f"{c['success_trained']:.2f}.", ""]
+    physics = ",".join(presets) if ev.get("presets") else "ideal"
     return "\n".join([
         f"# Residual policy card: `{model_name}`", "",
         f"A stable-baselines3 {t['algo'].upper()} policy that adds residuals to the trajectory generator's "
@@ -39,25 +53,22 @@ def card_markdown(model_name: str, train: dict, ev: dict, num_timesteps: int | N
         "## Training", "",
         f"- generator: `{t['generator']}`; algorithm: {t['algo']}; the model has trained for "
         f"{num_timesteps if num_timesteps is not None else '?'} segments in all (its last run asked for "
-        f"{t['timesteps']}); envs: {t['n_envs']}; seed: {t['seed']}"
+        f"{t['timesteps']}); envs: {t['n_envs']} ({t.get('vec_env', 'subproc')}); seed: {t['seed']}"
         + (f"; that run continued from `{t['init']}`" if t.get("init") else ""),
         f"- environment overrides: `{json.dumps(t['env'])}` (defaults: `WaypointsConfig`)",
         f"- policy: net_arch {p['net_arch']}, log_std_init {p['log_std_init']}, learning_rate "
         f"{p['learning_rate']}, gamma {p['gamma']}, PPO n_steps {p['ppo_n_steps']}, batch {p['ppo_batch_size']}, "
         f"epochs {p['ppo_n_epochs']}", "",
-        f"## Evaluation ({ev['n_episodes']} held-out courses, seeds {ev['seed0']}..{ev['seed0'] + ev['n_episodes'] - 1})",
-        "", f"Generator `{ev['generator']}` (sha256 `{ev.get('generator_sha256')}`). Mean ± 95% confidence "
-        "half-width.", "",
-        markdown_table(["policy"] + list(METRICS), rows), "",
-        f"Paired return difference (trained − zero residual): **{c['return_diff_mean']:.4g} ± "
-        f"{c['return_diff_ci95']:.2g}**; success rate {c['success_zero']:.2f} → {c['success_trained']:.2f}. "
-        f"Target (difference above its 95% CI, success not lower): **{'met' if c['target_met'] else 'not met'}**.", "",
+        f"## Evaluation ({ev['n_episodes']} held-out courses per preset, seeds {ev['seed0']}.."
+        f"{ev['seed0'] + ev['n_episodes'] - 1})",
+        "", f"Generator `{ev['generator']}` (sha256 `{ev.get('generator_sha256')}`); environment overrides "
+        f"`{json.dumps(ev.get('env_kwargs', {}))}`. Mean ± 95% confidence half-width; paired differences on the "
+        "same courses.", "", *ev_lines,
         "## Use and limits", "",
         "- Only meaningful with the generator it was trained with: its observation contains that generator's "
         "proposal, so a different checkpoint (e.g. a fine-tuned stage) needs its own policy.",
-        "- Trained and evaluated in the nominal simulator (no wind, noise or model mismatch).",
         "- Reproduce: `se3gym rl eval --policy assets/" + model_name + f" --generator {ev['generator']} "
-        f"--episodes {ev['n_episodes']} --seed0 {ev['seed0']}`.",
+        f"--episodes {ev['n_episodes']} --seed0 {ev['seed0']} --physics {physics}`.",
     ] + (["", "## Notes", "", note] if note else []))
 
 

@@ -16,7 +16,10 @@ from pathlib import Path
 from policies.residual import ALGOS, PolicyConfig, make_model
 from se3gym._io import atomic_write_text
 
-__all__ = ["ENV_ID", "TrainConfig", "make_envs", "train"]
+__all__ = ["ENV_ID", "TrainConfig", "load_config", "make_envs", "train"]
+
+#: Per-episode fields of the monitor CSVs besides return, length and time (the learning curve's).
+MONITOR_KEYS = ("is_success", "crashed", "course_time")
 
 #: The id workers use: the ``se3gym:`` prefix makes each worker import se3gym (which registers it).
 ENV_ID = "se3gym:SE3Waypoints-v0"
@@ -83,6 +86,59 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.env has unknown WaypointsConfig fields {sorted(unknown)}")
 
 
+def load_config(path: str | Path) -> tuple[TrainConfig, PolicyConfig]:
+    """A TOML file with ``[train]`` (TrainConfig fields), ``[policy]`` (PolicyConfig fields) and
+    ``[env]`` (WaypointsConfig overrides) tables -> the two configs; unknown keys are refused."""
+    import tomllib
+
+    from se3gym.paths import resolve
+
+    path = resolve(path)
+    try:
+        with open(path, "rb") as f:
+            d = tomllib.load(f)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"RL config not found: {path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path} is not valid TOML: {exc}") from None
+    unknown = set(d) - {"train", "policy", "env"}
+    if unknown:
+        raise ValueError(f"{path}: unknown tables {sorted(unknown)} (expected [train], [policy], [env])")
+    out = []
+    for cls, table in ((TrainConfig, "train"), (PolicyConfig, "policy")):
+        vals = dict(d.get(table, {}))
+        bad = set(vals) - {f.name for f in dataclasses.fields(cls)} - ({"env"} if cls is TrainConfig else set())
+        if bad:
+            raise ValueError(f"{path}: unknown [{table}] keys {sorted(bad)}")
+        if cls is TrainConfig:
+            vals["env"] = {**vals.get("env", {}), **d.get("env", {})}
+        if "net_arch" in vals:
+            vals["net_arch"] = tuple(vals["net_arch"])
+        out.append(cls(**vals))
+    return out[0], out[1]
+
+
+def _atomic_checkpoints(**kw):
+    """SB3's ``CheckpointCallback`` writing each checkpoint to a temporary file first and renaming it
+    (an interrupted save leaves the previous checkpoints whole; resume with ``--init`` on the last)."""
+    import os
+
+    from stable_baselines3.common.callbacks import CheckpointCallback
+
+    class AtomicCheckpointCallback(CheckpointCallback):
+        def _on_step(self) -> bool:
+            if self.n_calls % self.save_freq == 0:
+                path = Path(self._checkpoint_path(extension="zip"))
+                tmp = path.with_name(path.stem + ".partial.zip")
+                self.model.save(tmp)
+                os.replace(tmp, path)
+                if self.verbose >= 2:
+                    print(f"Saving model checkpoint to {path}")
+            return True
+
+    return AtomicCheckpointCallback(**kw)
+
+
 def _seeded_eval_callback(eval_env, seed: int, **kw):
     """SB3's ``EvalCallback`` that re-seeds the evaluation env before every evaluation, so each
     evaluation flies the same courses and ``best_model.zip`` is chosen on a fixed set."""
@@ -124,16 +180,16 @@ def make_envs(cfg: TrainConfig, n_envs: int, seed: int, monitor_dir: str | None 
         torch.set_num_threads(cfg.torch_threads)
         venv = SB3VecEnv(n_envs, seed=seed, generator=str(cfg.generator), **cfg.env)
         if monitor_dir is None:
-            return VecMonitor(venv)
+            return VecMonitor(venv, info_keywords=MONITOR_KEYS)
         Path(monitor_dir).mkdir(parents=True, exist_ok=True)
-        return VecMonitor(venv, filename=str(Path(monitor_dir) / "lanes"))
+        return VecMonitor(venv, filename=str(Path(monitor_dir) / "lanes"), info_keywords=MONITOR_KEYS)
     kwargs = {"generator": str(cfg.generator), **cfg.env}
     if n_envs > 1:  # each worker process sets its own threads; in process, the caller's stand
         kwargs["torch_threads"] = cfg.torch_threads
     vec_cls = SubprocVecEnv if n_envs > 1 else DummyVecEnv
     extra = {"vec_env_kwargs": {"start_method": "forkserver"}} if n_envs > 1 else {}
     return make_vec_env(worker_env, n_envs=n_envs, seed=seed, env_kwargs=kwargs, vec_env_cls=vec_cls,
-                        monitor_dir=monitor_dir, **extra)
+                        monitor_dir=monitor_dir, monitor_kwargs={"info_keywords": MONITOR_KEYS}, **extra)
 
 
 def effective_timesteps(cfg: TrainConfig, policy: PolicyConfig) -> int:
@@ -146,8 +202,6 @@ def effective_timesteps(cfg: TrainConfig, policy: PolicyConfig) -> int:
 
 def train(cfg: TrainConfig, policy: PolicyConfig | None = None) -> Path:
     """Train; returns the path of the final model."""
-    from stable_baselines3.common.callbacks import CheckpointCallback
-
     policy = PolicyConfig() if policy is None else policy  # (threads: the command sets cfg.torch_threads)
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -163,8 +217,8 @@ def train(cfg: TrainConfig, policy: PolicyConfig | None = None) -> Path:
     callbacks = []
     eval_env = None
     if cfg.checkpoint_freq:
-        callbacks.append(CheckpointCallback(save_freq=max(cfg.checkpoint_freq // cfg.n_envs, 1),
-                                            save_path=str(out / "checkpoints"), name_prefix=cfg.algo))
+        callbacks.append(_atomic_checkpoints(save_freq=max(cfg.checkpoint_freq // cfg.n_envs, 1),
+                                             save_path=str(out / "checkpoints"), name_prefix=cfg.algo))
     if cfg.eval_freq:
         eval_env = make_envs(cfg, 1, cfg.eval_seed)
         callbacks.append(_seeded_eval_callback(

@@ -2,7 +2,7 @@
 
 One step is one segment: the generator's proposal (network forward, completion), the flat reference,
 the feasibility terms and the MuJoCo flight at 500 Hz. Per task (``--tasks``: the gentle ``ideal``
-default and the ``agile`` task, agility 3 under the ``realistic`` preset), runs zero-residual
+task and the ``agile`` default, agility 3.5 under the ``realistic`` preset), runs zero-residual
 episodes on seeded courses in one process (the generator and model loaded outside the timing):
 the single env, then the vector env with ``--num-envs`` lanes (``gymnasium.make_vec(...,
 vectorization_mode="vector_entry_point")``: batched proposals, references and flights), in the same
@@ -21,7 +21,7 @@ from se3gym.bench.common import RESULTS_DIR, machine_info, markdown_table, write
 
 
 #: The benchmark's tasks: WaypointsConfig overrides.
-TASKS = {"gentle": {}, "agile": {"physics": "realistic", "agility": 3.0}}
+TASKS = {"gentle": {"physics": "ideal", "agility": 1.0}, "agile": {}}
 
 
 def build_parser(parser: argparse.ArgumentParser) -> None:
@@ -120,8 +120,8 @@ def run(args: argparse.Namespace) -> int:
     md = ("# SE3Waypoints-v0 throughput\n\nZero-residual segments per second in one process; `single`: "
           "`gymnasium.make`, one course; `vector`: `gymnasium.make_vec(..., vectorization_mode=\"vector_entry_point\")`, "
           "N courses with batched proposals, references and flights (compiled closed loop, "
-          "vehicles over the cores), measured in the same run. Tasks: `gentle` the env's default (ideal physics, "
-          "agility 1), `agile` agility 3 under the `realistic` preset (shorter, faster segments).\n\n" + markdown_table(
+          "vehicles over the cores), measured in the same run. Tasks: `gentle` ideal physics at agility 1, "
+          "`agile` the env's default (agility 3.5 under the `realistic` preset: shorter, faster segments).\n\n" + markdown_table(
               ["task", "env", "lanes", "segments/s", "x single", "ms/step", "sim s / wall s", "mean segment [s]"],
               rows))
     print(md)

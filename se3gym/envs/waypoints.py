@@ -22,9 +22,12 @@ from se3gym.envs.synthesis import restrict
 from se3gym.envs.units import QUAD_LENGTH_UNIT, PlanningUnits
 from se3gym.trajectory import Boundary
 
-__all__ = ["REWARD_TERMS", "SE3WaypointsEnv", "WaypointsConfig"]
+__all__ = ["GENTLE", "REWARD_TERMS", "SE3WaypointsEnv", "WaypointsConfig"]
 
 REWARD_TERMS = ("progress", "waypoint", "tracking", "violation", "time", "crash")
+#: The gentle task (``gymnasium.make("SE3Waypoints-v0", **GENTLE)``): the ideal world at agility 1,
+#: where the zero residual reaches every waypoint (the default before the agile, realistic task).
+GENTLE = {"physics": "ideal", "agility": 1.0}
 _F64 = torch.float64
 
 
@@ -48,7 +51,10 @@ class WaypointsConfig:
         pass_speed: speed through intermediate waypoints without given twists [m/s].
         length_unit: planning length unit [m] (``se3gym.envs.units``).
         agility: planning time unit 1 / agility [1/s]: speeds x agility, accelerations x agility^2,
-            durations / agility (``PlanningUnits.agile``; 1 is the gentle regime).
+            durations / agility (``PlanningUnits.agile``; 1 is the gentle regime). The default 3.5
+            is where the shipped generator's plans start to ask more than the rotors give: with
+            the zero residual under ``realistic`` about 3 in 10 courses end in a divergence
+            (``docs/results/rl_eval.md``), which a residual policy can learn to avoid.
         reach_radius: a waypoint is reached when the segment ends this close to it [m].
         n_lookahead: upcoming waypoints in the observation [-].
         residual_scale_c: action 1 adds this to a free coefficient [planning twist units].
@@ -58,10 +64,11 @@ class WaypointsConfig:
         plan_dt: sample step of the flat reference built from a plan [s].
         dt_control: control period of the simulator [s].
         divergence_bound: tracking error that counts as a crash [m].
-        physics: the world flown in, a ``quad_sim.presets`` name: ``"ideal"`` (default),
-            ``"realistic"`` (drag, turbulence, mocap noise, latency, +-10 % parameters per reset) or
-            ``"windy"``; with it the preset's controller (``quad_sim.controller_config``). An explicit
-            ``disturbance`` argument replaces the preset's world.
+        physics: the world flown in, a ``quad_sim.presets`` name: ``"ideal"`` (the gentle
+            regression world), ``"realistic"`` (the default: drag, turbulence, mocap noise, latency,
+            +-10 % parameters per reset) or ``"windy"``; with it the preset's controller
+            (``quad_sim.controller_config``). An explicit ``disturbance`` argument replaces the
+            preset's world. ``GENTLE`` holds the overrides of the old gentle, ideal task.
         max_steps_per_waypoint: the episode is truncated after this many steps per waypoint of
             its course (tries at each waypoint, on average) [-]; 64 steps for the default 4 waypoints.
         w_progress [1/m], w_waypoint [-], w_tracking [1/m], w_violation [-], w_time [1/s],
@@ -83,7 +90,7 @@ class WaypointsConfig:
     max_turn: float = math.pi / 2
     pass_speed: float = 0.15
     length_unit: float = QUAD_LENGTH_UNIT
-    agility: float = 1.0
+    agility: float = 3.5
     reach_radius: float = 0.1
     n_lookahead: int = 2
     residual_scale_c: float = 0.1
@@ -93,7 +100,7 @@ class WaypointsConfig:
     plan_dt: float = 0.01
     dt_control: float = 0.002
     divergence_bound: float = 0.5
-    physics: str = "ideal"
+    physics: str = "realistic"
     max_steps_per_waypoint: int = 16
     w_progress: float = 2.0
     w_waypoint: float = 1.0
@@ -188,6 +195,7 @@ class SE3WaypointsEnv(gym.Env):
     | 9      z                                      | altitude                                | m     |
     | 10     waypoints left / K                     | course progress                         | -     |
     | next 6 per look-ahead waypoint               | R^T (p_k - x) [m], cos, sin of its yaw relative to the body yaw, 1 if it exists (else 0 and zeros) | m, - |
+    | next 7                                       | the last segment's end: R^T (x - x_plan) [m], R^T (v - v_plan) [m/s] (flown minus planned), its RMS tracking error [m]; zeros after reset | m, m/s, m |
     | last 6 n_f + 2                               | proposal c_f (row-major), tau, T = duration(tau) | planning units, -, s |
 
     | Reward term (each in ``info["reward_terms"]``) | value                                          |
@@ -242,7 +250,7 @@ class SE3WaypointsEnv(gym.Env):
         self.n_out = int(self.gen.cfg.network.n_out)
         n_act = 6 * self.n_out + 1
         self.action_space = spaces.Box(-1.0, 1.0, shape=(n_act,), dtype=np.float32)
-        self.obs_dim = 11 + 6 * cfg.n_lookahead + 6 * self.n_out + 2
+        self.obs_dim = 11 + 6 * cfg.n_lookahead + 7 + 6 * self.n_out + 2
         self.observation_space = spaces.Box(-cfg.obs_clip, cfg.obs_clip, shape=(self.obs_dim,), dtype=np.float32)
         self.course: Course | None = None
         self._logs: list = []
@@ -315,6 +323,7 @@ class SE3WaypointsEnv(gym.Env):
         self.sim.reset(g[:3, 3], g[:3, :3], np.zeros(3), np.zeros(3), rng=self.np_random)
         self._target, self._dxi_plan, self._time, self._logs = 0, torch.zeros(6, dtype=_F64), 0.0, []
         self._steps, self._max_steps = 0, self.cfg.max_steps_per_waypoint * course.K
+        self._last_error = (np.zeros(3), np.zeros(3), 0.0)  # flown minus planned at the last segment's end
         self._proposal = yield from self._propose()
         return self._obs(), self._info_reset()
 
@@ -355,6 +364,8 @@ class SE3WaypointsEnv(gym.Env):
                 parts.append(np.concatenate((R.T @ (self.course.positions[k] - x), [math.cos(dyaw), math.sin(dyaw), 1.0])))
             else:
                 parts.append(np.zeros(6))
+        e_x, e_v, rms = self._last_error
+        parts += [R.T @ e_x, R.T @ e_v, [rms]]
         p = self._proposal
         parts += [p.c[0].reshape(-1).numpy(), [float(p.tau[0]), float(self.units.time_from_planning(p.T[0]))]]
         obs = np.concatenate([np.asarray(q, dtype=float).reshape(-1) for q in parts])
@@ -426,6 +437,9 @@ class SE3WaypointsEnv(gym.Env):
         log = (logs[0] if len(logs) == 1 else concatenate_logs(logs)) if logs else None
         if log is not None:
             self._logs.append(log)
+            if len(log):
+                self._last_error = (log.position[-1] - log.ref_position[-1], log.velocity[-1] - log.ref_velocity[-1],
+                                    float(min(log.rms_position_error, cfg.tracking_cap)))
         x_after = log.position[-1] if log is not None else x_before
         reached = crash_reason is None and float(np.linalg.norm(x_after - goal)) <= cfg.reach_radius
         terms, seg = self._reward_terms(x_before, x_after, goal, log, feas, reached, crash_reason)

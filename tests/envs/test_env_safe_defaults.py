@@ -15,7 +15,7 @@ from _env_helpers import tiny_checkpoint, tiny_generator  # noqa: E402
 
 import quad_sim  # noqa: E402
 from se3gym.envs.course import MAX_SEGMENT, MIN_ALTITUDE, Course, random_course  # noqa: E402
-from se3gym.envs.waypoints import SE3WaypointsEnv, WaypointsConfig  # noqa: E402
+from se3gym.envs.waypoints import GENTLE, SE3WaypointsEnv, WaypointsConfig  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 COURSE = {"start": {"position": [0.0, 0.0, 1.0]}, "waypoints": [{"position": [0.3, 0.1, 1.05], "yaw": 0.2}]}
@@ -35,13 +35,13 @@ def _first_reward(env, seed):
 def test_sensor_noise_follows_the_reset_seed(tiny):
     """The frozen-noise reproduction: one fixed course, noise on, zero action. Before, every seed gave
     the same reward (the simulator re-seeded from Disturbance.seed at each reset)."""
-    env = SE3WaypointsEnv(generator=tiny, disturbance=NOISY)
+    env = SE3WaypointsEnv(generator=tiny, disturbance=NOISY, **GENTLE)
     r = {s: _first_reward(env, s) for s in (1, 2, 12345)}
     assert len(set(r.values())) == 3, r
     assert _first_reward(env, 2) == r[2]  # same seed, same episode
-    other = SE3WaypointsEnv(generator=tiny, disturbance=NOISY)
+    other = SE3WaypointsEnv(generator=tiny, disturbance=NOISY, **GENTLE)
     assert _first_reward(other, 12345) == r[12345]
-    quiet = SE3WaypointsEnv(generator=tiny)  # without noise the seed does not matter on a fixed course
+    quiet = SE3WaypointsEnv(generator=tiny, **GENTLE)  # without noise the seed does not matter on a fixed course
     assert _first_reward(quiet, 1) == _first_reward(quiet, 2)
 
 
@@ -130,7 +130,7 @@ def test_time_limit_scales_with_the_course(tiny):
 
 
 def test_tracking_term_is_capped(tiny):
-    env = SE3WaypointsEnv(generator=tiny, n_waypoints=1)
+    env = SE3WaypointsEnv(generator=tiny, n_waypoints=1, **GENTLE)
     env.reset(seed=0)
     log = types.SimpleNamespace(duration=1.0, rms_position_error=2505.9, max_position_error=4000.0,
                                 saturation_share=0.0)
@@ -154,7 +154,7 @@ def test_unknown_course_keys_are_refused_anywhere(course, match):
 
 
 def test_out_of_limit_twists_are_refused_and_clamps_reported(tiny):
-    env = SE3WaypointsEnv(generator=tiny, n_waypoints=1)
+    env = SE3WaypointsEnv(generator=tiny, n_waypoints=1, **GENTLE)
     fast = {"waypoints": [{"position": [0.3, 0.0, 1.0], "twist": [0, 0, 0, 5.0, 0, 0]}]}
     with pytest.raises(ValueError, match=r"waypoint 1: the linear part of its twist has norm 5 m/s, beyond"):
         env.reset(seed=0, options={"course": fast})

@@ -15,7 +15,7 @@ from _env_helpers import tiny_checkpoint, tiny_generator  # noqa: E402
 
 from quad_sim.flatness import reference_from_twist  # noqa: E402
 from se3gym.envs.course import random_course  # noqa: E402
-from se3gym.envs.waypoints import REWARD_TERMS, SE3WaypointsEnv, WaypointsConfig  # noqa: E402
+from se3gym.envs.waypoints import GENTLE, REWARD_TERMS, SE3WaypointsEnv, WaypointsConfig  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -31,7 +31,8 @@ def ckpt(tmp_path_factory):
 
 
 def make(tiny, **kw):
-    kw.setdefault("n_waypoints", 2)
+    """The gentle task (ideal world, agility 1): these tests check the env's mechanics exactly."""
+    kw = {"n_waypoints": 2, **GENTLE, **kw}
     return SE3WaypointsEnv(generator=tiny, **kw)
 
 
@@ -244,7 +245,7 @@ def test_bench_env_reports_steps_per_second(ckpt, tmp_path, capsys):
                  "--out", str(tmp_path)]) == 0
     r = json.loads((tmp_path / "env.json").read_text())
     assert r["steps"] == 3 and r["steps_per_s"] > 0 and r["sim_s_per_wall_s"] > 0
-    assert set(r["tasks"]) == {"gentle", "agile"} and r["tasks"]["agile"]["config"]["physics"] == "realistic"
+    assert set(r["tasks"]) == {"gentle", "agile"} and r["tasks"]["gentle"]["config"]["physics"] == "ideal"
     for task in r["tasks"].values():
         v = task["vector"]
         assert v["num_envs"] == 3 and v["segments"] == 6 and v["steps_per_s"] > 0

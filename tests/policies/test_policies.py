@@ -95,14 +95,30 @@ def test_rl_help(action, capsys):
     assert "--generator" in capsys.readouterr().out
 
 
+def _ep(i, **kw):
+    return {"seed": i, "return": 1.0, "success": 1.0, "crashed": 0.0, "course_time": 3.0, "tracking_error": 0.02, **kw}
+
+
 def test_compare_and_summary():
-    zero = [{"seed": i, "return": 1.0 + 0.1 * i, "success": 1.0} for i in range(4)]
-    trained = [{"seed": i, "return": 2.0 + 0.1 * i, "success": 1.0} for i in range(4)]
+    zero = [_ep(i, **{"return": 1.0 + 0.1 * i}) for i in range(4)]
+    trained = [_ep(i, **{"return": 2.0 + 0.1 * i}) for i in range(4)]
     c = compare(zero, trained)
     assert c["return_diff_mean"] == pytest.approx(1.0) and c["return_diff_ci95"] == pytest.approx(0.0, abs=1e-12)
-    assert c["target_met"]
+    assert c["target_met"] and c["no_loss"] and not c["user_gain"]  # more return, nothing a user sees
     worse = [dict(e, success=0.0) for e in trained]
-    assert not compare(zero, worse)["target_met"]
+    assert not compare(zero, worse)["target_met"] and not compare(zero, worse)["no_loss"]
+    # the user-facing gains, each beyond its paired interval: crash rate halved, success +10 points, tracking -30 %
+    n = 40
+    crashy = [_ep(i, crashed=float(i % 2), success=float(1 - i % 2)) for i in range(n)]
+    safer = [_ep(i, crashed=float(i % 4 == 1), success=float(i % 4 != 1)) for i in range(n)]  # half of those crash
+    g = compare(crashy, safer)
+    assert g["gains"]["crash_rate_halved"] and g["gains"]["success_up_10_points"] and g["user_gain"]
+    assert g["paired"]["crashed"]["diff"] == pytest.approx(-0.25)
+    tracked = compare([_ep(i, tracking_error=0.02 + 1e-3 * (i % 3)) for i in range(n)],
+                      [_ep(i, tracking_error=0.01 + 1e-3 * (i % 3)) for i in range(n)])
+    assert tracked["gains"] == {"crash_rate_halved": False, "success_up_10_points": False, "tracking_down_30_percent": True}
+    noisy = compare(crashy, [_ep(i, crashed=float(i % 2 == 1 and i % 3 != 0)) for i in range(n)])
+    assert not noisy["gains"]["crash_rate_halved"]  # a smaller drop than half
     with pytest.raises(ValueError, match="same courses"):
         compare(zero, trained[::-1])
     metrics = ("return", "success", "course_time", "tracking_error", "violation", "waypoints_reached", "crashed")
@@ -127,6 +143,14 @@ def test_rl_train_and_eval_cli(ckpt, tmp_path, capsys):
     assert any(r.get("eval/mean_reward") for r in rows) and any(r.get("train/loss") for r in rows)
     assert list((out / "monitor").glob("*.monitor.csv")) and (out / "eval" / "evaluations.npz").exists()
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["model"] == str(model)
+    # the learning curve from the run's own records, with success and crash rate per episode
+    png = tmp_path / "curve.png"
+    assert main(["rl", "curve", "--run", str(out), "--out", str(png), "--window", "2"]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    from policies.curve import load_episodes
+
+    ep = load_episodes(out)
+    assert len(ep["return"]) > 0 and np.isfinite(ep["crashed"]).all() and set(np.unique(ep["success"])) <= {0.0, 1.0}
     # fine-tuning continues the saved model
     rc = main(["rl", "train", "--timesteps", "16", "--generator", str(ckpt), "--n-waypoints", "1", "--eval-freq", "0",
                "--checkpoint-freq", "0", "--out", str(tmp_path / "ft"), "--no-progress", "--n-steps", "16",
@@ -134,15 +158,52 @@ def test_rl_train_and_eval_cli(ckpt, tmp_path, capsys):
     assert rc == 0 and load_model(tmp_path / "ft" / "ppo_final.zip").num_timesteps == 32 + 16
     res = tmp_path / "res"
     rc = main(["rl", "eval", "--policy", str(model), "--generator", str(ckpt), "--episodes", "2", "--n-waypoints", "1",
-               "--out", str(res)])
+               "--physics", "ideal,windy", "--out", str(res)])
     assert rc == 0
     payload = json.loads((res / "rl_eval.json").read_text())
-    assert set(payload["summaries"]) == {"zero_residual", "trained"}
-    assert len(payload["episodes"]["trained"]) == 2 and "target met" in (res / "rl_eval.md").read_text()
+    assert set(payload["presets"]) == {"ideal", "windy"} and set(payload["summaries"]) == {"zero_residual", "trained"}
+    for res_ in payload["presets"].values():
+        assert len(res_["episodes"]["trained"]) == 2 and set(res_["comparison"]["paired"]) == {
+            "return", "success", "crashed", "course_time", "tracking_error"}
+    md = (res / "rl_eval.md").read_text()
+    assert "## `windy`" in md and "User-facing gain" in md
     # the card is written from those files
     assets = tmp_path / "assets"
     assert main(["rl", "card", "--model", str(model), "--eval", str(res / "rl_eval.json"), "--out", str(assets)]) == 0
     card = (assets / "POLICY.md").read_text()
-    assert (assets / "policy_ppo.zip").exists() and f"{payload['comparison']['return_diff_mean']:.4g}" in card
+    diff = payload["presets"]["windy"]["comparison"]["paired"]["return"]["diff"]
+    assert (assets / "policy_ppo.zip").exists() and f"{diff:+.4g}" in card and "### `windy`" in card
     assert main(["rl", "card", "--model", str(out / "best_model.zip"), "--eval", str(res / "rl_eval.json"),
                  "--out", str(assets)]) == 2  # the evaluation is of another model
+
+
+def test_rl_configs_load_and_refuse_unknown_keys(tmp_path):
+    from policies.train import load_config
+
+    for name, algo in (("rl_ppo.toml", "ppo"), ("rl_sac.toml", "sac")):
+        cfg, pol = load_config(f"assets/configs/{name}")
+        assert cfg.algo == algo and cfg.vec_env == "batched" and cfg.n_envs > 1 and pol.net_arch == (64, 64)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[train]\nalgo = 'ppo'\nspeed = 3\n")
+    with pytest.raises(ValueError, match=r"unknown \[train\] keys \['speed'\]"):
+        load_config(bad)
+    bad.write_text("[trainer]\n")
+    with pytest.raises(ValueError, match="unknown tables"):
+        load_config(bad)
+    bad.write_text("[env]\nagility = 2.0\n[train]\ntimesteps = 5\n")
+    cfg, _ = load_config(bad)
+    assert cfg.env == {"agility": 2.0} and cfg.timesteps == 5
+    with pytest.raises(FileNotFoundError, match="RL config not found"):
+        load_config(tmp_path / "missing.toml")
+
+
+def test_rl_train_from_a_config_with_flag_overrides(ckpt, tmp_path):
+    conf = tmp_path / "tiny_rl.toml"
+    conf.write_text("[train]\nalgo = 'ppo'\ntimesteps = 1000\nn_envs = 2\neval_freq = 0\ncheckpoint_freq = 0\n"
+                    "[policy]\nppo_n_steps = 4\nppo_batch_size = 8\n[env]\nn_waypoints = 1\n")
+    out = tmp_path / "run"
+    assert main(["rl", "train", "--config", str(conf), "--timesteps", "8", "--generator", str(ckpt), "--out", str(out),
+                 "--no-progress"]) == 0
+    saved = json.loads((out / "train_config.json").read_text())
+    assert saved["train"]["timesteps"] == 8 and saved["train"]["n_envs"] == 2 and saved["policy"]["ppo_n_steps"] == 4
+    assert saved["train"]["env"] == {"n_waypoints": 1} and saved["effective_timesteps"] == 8
