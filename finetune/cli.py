@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 
 from se3gym.cli import HelpFormatter, int_range
 from se3gym.paths import ASSETS
@@ -46,7 +47,15 @@ def build_parser(p: argparse.ArgumentParser) -> None:
     e.add_argument("--problems", type=int_range(1), default=256, help="held-out problems")
     e.add_argument("--waypoints", type=int, nargs="*", default=[2, 3, 4, 5, 6],
                    help="one course per entry, with that many waypoints (default 2 3 4 5 6; none: no flights)")
-    e.add_argument("--out-dir", default="runs/finetune_eval", help="where finetune.{md,json} go")
+    e.add_argument("--agile-courses", type=int_range(0), default=50,
+                   help="held-out courses of 2-6 waypoints flown at --agility (0: none)")
+    e.add_argument("--agility", type=float, default=3.5, help="agility of the agile flights")
+    e.add_argument("--sweep", default="1,2,3,3.5,4,5,6",
+                   help="agility settings of the speed sweep, comma-separated ('none': no sweep)")
+    e.add_argument("--sweep-courses", type=int_range(1), default=50, help="courses per model and sweep point")
+    e.add_argument("--physics", choices=("ideal", "realistic", "windy"), default="ideal",
+                   help="physics preset of the agile flights and the sweep")
+    e.add_argument("--out-dir", default="runs/finetune_eval", help="where finetune.{md,json} and finetune_sweep.png go")
     e.add_argument("--json", action="store_true", help="print the payload as a last line of JSON")
     e.add_argument("--force", action="store_true", help="replace finetune.{md,json} in docs/results/")
 
@@ -70,12 +79,20 @@ def run(args: argparse.Namespace) -> int:
         from finetune.evaluate import evaluate_checkpoints
         from se3gym.outputs import check_dir
 
+        sweep = [] if args.sweep.strip().lower() == "none" else [float(a) for a in args.sweep.split(",") if a.strip()]
+        if any(not (math.isfinite(a) and a > 0) for a in sweep + [args.agility]):
+            raise ValueError(f"agility settings must be finite numbers > 0, got --agility {args.agility}, --sweep {args.sweep}")
         check_dir(args.out_dir, stems=["finetune"], force=args.force)
+        if sweep:
+            from se3gym.outputs import check_file
+
+            check_file(Path(args.out_dir) / "finetune_sweep.png", force=args.force, what="speed sweep plot")
         paths = {k: getattr(args, k) for k in ("pretrained", "stage1", "stage2") if Path(getattr(args, k)).is_file()}
         if not paths:
             raise FileNotFoundError(f"none of the checkpoints exists: {args.pretrained}, {args.stage1}, {args.stage2}")
         payload = evaluate_checkpoints(paths, n_problems=args.problems, waypoints=tuple(args.waypoints),
-                                       out_dir=args.out_dir)
+                                       out_dir=args.out_dir, agile_courses=args.agile_courses, agility=args.agility,
+                                       sweep=sweep, sweep_courses=args.sweep_courses, physics=args.physics)
         if args.json:
             print(json.dumps({k: payload[k] for k in ("results", "targets")}, default=float))
         return 0

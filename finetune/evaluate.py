@@ -84,9 +84,13 @@ def flight_metrics(gen: Generator, waypoints: list[int], quad=None, units: Plann
 
 def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, waypoints=(2, 3, 4, 5, 6),
                          data: QuadDataConfig | None = None, out_dir: str | Path | None = None,
-                         limits: QuadLimits | None = None, log=print) -> dict:
-    """Evaluate each checkpoint of ``paths`` (name -> file); write ``finetune.{md,json}`` under
-    ``out_dir`` (None: do not write). Returns the payload."""
+                         limits: QuadLimits | None = None, log=print, *, agile_courses: int = 0,
+                         agility: float = 3.5, sweep=(), sweep_courses: int = 50, physics: str = "ideal") -> dict:
+    """Evaluate each checkpoint of ``paths`` (name -> file); write ``finetune.{md,json}`` (and with
+    a ``sweep``, ``finetune_sweep.png``) under ``out_dir`` (None: do not write). Returns the payload.
+
+    ``agile_courses`` held-out courses flown at ``agility`` and the speed ``sweep`` over agility
+    settings (``sweep_courses`` courses each) are :mod:`finetune.agile`'s, under ``physics``."""
     import quad_sim
     from se3gym.results import machine_info
 
@@ -110,11 +114,44 @@ def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, wa
                f"{res['flight']['crash_rate']:.2f}" if waypoints else ""))
     payload = {"n_problems": n_problems, "held_out_seed": HELD_OUT_SEED, "waypoints": list(waypoints),
                "limits": lim.as_dict(), "results": results, "targets": targets(results), "machine": machine_info()}
+    if agile_courses or sweep:
+        from finetune.agile import AGILE_SEED, fly_courses, speed_sweep, sweep_plot
+
+        payload["agile"] = {"agility": agility, "physics": physics, "courses": agile_courses, "seed": AGILE_SEED,
+                            "results": {}}
+        for name, gen in models.items():
+            if agile_courses:
+                r = fly_courses(gen, agility, agile_courses, physics=physics)
+                payload["agile"]["results"][name] = r
+                log(f"{name} at agility {agility:g}: crash rate {r['crash_rate']:.2f}, rms "
+                    f"{1e3 * r['rms_tracking_error_mean']:.1f} mm, attitude error {r['attitude_error_deg_mean']:.2f} deg")
+        payload["agile"]["targets"] = agile_targets(payload["agile"]["results"])
+        if sweep:
+            payload["sweep"] = {"agility": list(sweep), "courses": sweep_courses, "physics": physics,
+                                "results": speed_sweep(models, sweep, sweep_courses, physics=physics, log=log)}
     if out_dir is not None:
         from se3gym.results import write_results
 
+        if "sweep" in payload:
+            payload["sweep"]["png"] = sweep_plot(payload["sweep"]["results"], Path(out_dir) / "finetune_sweep.png")
         write_results(Path(out_dir), "finetune", payload, markdown(payload))
     return payload
+
+
+def agile_targets(res: dict) -> dict:
+    """Issue 19's targets at the agile setting, where stage 2 (and the pretrained model) were flown:
+    no crash, saturation <= 1 %, tracking RMS <= 2 cm, attitude error >= 5x below the pretrained
+    model's, at a mean course speed >= 1.5 m/s (None where not measurable)."""
+    s2, p0 = res.get("stage2"), res.get("pretrained")
+    if not s2:
+        return {}
+    out = {"mean_speed_ge_1_5": bool(s2["mean_speed_mean"] >= 1.5), "stage2_no_crash": s2["crash_rate"] == 0.0,
+           "stage2_saturation_le_1pct": bool(s2["saturation_share_mean"] <= 0.01),
+           "stage2_rms_le_2cm": bool(s2["rms_tracking_error_mean"] <= 0.02)}
+    if p0:
+        out["attitude_error_ratio"] = p0["attitude_error_deg_mean"] / max(s2["attitude_error_deg_mean"], 1e-12)
+        out["attitude_error_5x_lower"] = bool(out["attitude_error_ratio"] >= 5.0)
+    return out
 
 
 def targets(results: dict) -> dict:
@@ -152,4 +189,26 @@ def markdown(payload: dict) -> str:
                   markdown_table(["metric"] + names, [[k] + [res[n]["flight"][k] for n in names] for k in fk])]
     if payload["targets"]:
         lines += ["", "Targets (issue 7): " + ", ".join(f"{k} = {v}" for k, v in payload["targets"].items())]
+    ag = payload.get("agile")
+    if ag and ag["results"]:
+        from finetune.agile import SWEEP_KEYS
+
+        an = list(ag["results"])
+        lines += ["", f"## Agile flights (agility {ag['agility']:g}, `{ag['physics']}` physics)", "",
+                  f"{ag['courses']} held-out random courses of 2-6 waypoints (seeds {ag['seed']}..), planned as "
+                  "`se3gym fly --agility` plans them (refined) and flown together in a `BatchSimulator`. "
+                  "`align_deg`: angle between the plan's body z and the thrust direction its translation needs; "
+                  "`attitude_error_deg`: planned vs flown attitude; errors in m, times in s, speeds in m/s "
+                  "(tracking, saturation and attitude over the courses that did not crash).", "",
+                  markdown_table(["metric"] + an, [[k] + [ag["results"][n][k] for n in an] for k in SWEEP_KEYS]), "",
+                  "Targets (issue 19, at this setting): " + (", ".join(f"{k} = {v}" for k, v in ag["targets"].items())
+                                                             or "-")]
+    sw = payload.get("sweep")
+    if sw:
+        from finetune.agile import sweep_markdown
+
+        lines += ["", f"## Speed sweep (`{sw['physics']}` physics, {sw['courses']} courses per point)", "",
+                  "The same measures against the agility setting, from the gentle regime (1) to where the models "
+                  "break; `finetune_sweep.png` plots them.", "", sweep_markdown(sw["results"]), "",
+                  "![speed sweep](finetune_sweep.png)"]
     return "\n".join(lines)

@@ -177,7 +177,7 @@ def run(args: argparse.Namespace) -> int:
         "wall_s": {"plan": plan_s, "fly": fly_s},
     }
     if args.png:
-        summary["png"] = str(plot_flight(log, plan.goals, args.png))
+        summary["png"] = str(plot_flight(log, plan.goals, args.png, plan_poses=(t_plan, g_plan)))
     _print_table(summary)
     outputs.wrote(rrd, summary.get("png"))
     if args.spawn and rrd:
@@ -212,27 +212,51 @@ def _print_table(s: dict) -> None:
         print(f"  watch it: rerun {s['rrd']}")
 
 
-def plot_flight(log, goals: np.ndarray, path: Path) -> Path:
-    """Save a picture of a flight: the path in 3D with the waypoints, and the tracking error."""
+def plot_flight(log, goals: np.ndarray, path: Path, plan_poses=None, n_frames: int = 10) -> Path:
+    """Save a picture of a flight: the path in 3D with the waypoints and, given ``plan_poses`` (the
+    plan's times and (M, 4, 4) poses on the flight's clock), body frames (x red, y green, z blue
+    triads) of the plan (thin) and of the flight (thick) at ``n_frames`` instants; then the
+    position error and the planned-vs-flown attitude error over time."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig = plt.figure(figsize=(10, 4.2))
-    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    with_att = plan_poses is not None
+    fig = plt.figure(figsize=(14 if with_att else 10, 4.6))
+    ax = fig.add_subplot(1, 3 if with_att else 2, 1, projection="3d")
     ref = log.ref_position
     ax.plot(*ref.T, "--", color="0.5", lw=1, label="plan")
     ax.plot(*log.position.T, color="tab:blue", lw=1.5, label="flown")
     ax.scatter(*goals[:, :3, 3].T, color="tab:red", s=30, label="waypoints")
     ax.scatter(*log.position[0], color="k", s=20, label="start")
+    if with_att:
+        t_plan, g_plan = plan_poses
+        span = np.ptp(np.vstack([log.position, ref]), axis=0).max()
+        L = 0.06 * max(span, 0.1)  # triad arm length
+        colors = ("tab:red", "tab:green", "tab:blue")
+        for t in np.linspace(log.t[0], log.t[-1], n_frames):
+            k = min(int(np.searchsorted(log.t, t)), len(log) - 1)
+            j = min(int(np.searchsorted(t_plan, t)), len(t_plan) - 1)
+            for origin, R, lw, alpha in ((g_plan[j, :3, 3], g_plan[j, :3, :3], 0.8, 0.5),
+                                         (log.position[k], log.rotation[k], 1.8, 1.0)):
+                for a in range(3):
+                    ax.plot(*np.stack([origin, origin + L * R[:, a]]).T, color=colors[a], lw=lw, alpha=alpha)
+        ax.set_title("body frames: plan (thin) and flown (thick)", fontsize=9)
     ax.set_xlabel("x [m]"), ax.set_ylabel("y [m]"), ax.set_zlabel("z [m]")
     ax.legend(loc="upper left", fontsize=8)
-    ax2 = fig.add_subplot(1, 2, 2)
+    ax2 = fig.add_subplot(1, 3 if with_att else 2, 2)
     ax2.plot(log.t, 1e3 * log.position_error_norm, color="tab:blue")
     ax2.set_xlabel("time [s]"), ax2.set_ylabel("position error [mm]")
     ax2.set_title(f"RMS {1e3 * log.rms_position_error:.2f} mm, max {1e3 * log.max_position_error:.2f} mm")
     ax2.grid(alpha=0.3)
+    if with_att:
+        att = np.degrees(log.planned_vs_flown_attitude(plan_poses[0], plan_poses[1][:, :3, :3]))
+        ax3 = fig.add_subplot(1, 3, 3)
+        ax3.plot(log.t, att, color="tab:purple")
+        ax3.set_xlabel("time [s]"), ax3.set_ylabel("planned vs flown attitude [deg]")
+        ax3.set_title(f"attitude error mean {att.mean():.2f} deg, max {att.max():.2f} deg")
+        ax3.grid(alpha=0.3)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

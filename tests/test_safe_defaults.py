@@ -27,7 +27,7 @@ README_COMMANDS = [
     "train --config assets/configs/pretrain.toml --steps 1 --no-progress",
     "finetune stage1 --config assets/configs/finetune_stage1.toml --steps 1 --batch 4 --no-progress",
     "finetune stage2 --config assets/configs/finetune_stage2.toml --steps 1 --batch 4 --no-progress",
-    "finetune eval --problems 2 --waypoints",
+    "finetune eval --problems 2 --waypoints --agile-courses 1 --sweep 1 --sweep-courses 1",
     "rl train --algo ppo --timesteps 8 --n-steps 8 --batch-size 8 --eval-freq 0 --checkpoint-freq 0 --no-progress",
     "rl eval --episodes 1 --n-waypoints 1",
     "primitives --n 1 --no-rrd",

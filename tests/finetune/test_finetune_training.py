@@ -129,9 +129,21 @@ def test_cli_stage1_stage2_eval(init, tmp_path, capsys):
     assert g2.meta["stage"] == "stage2" and g2.meta["anchor"] == str(s1) and g2.meta["quad"]["lambda0"]["align"] == 50.0
     capsys.readouterr()
     assert main(["finetune", "eval", "--pretrained", init, "--stage1", str(s1), "--stage2", str(s2),
-                 "--problems", "8", "--waypoints", "2", "--out-dir", str(tmp_path / "res"), "--json"]) == 0
+                 "--problems", "8", "--waypoints", "2", "--agile-courses", "3", "--agility", "2", "--sweep", "1,3",
+                 "--sweep-courses", "2", "--out-dir", str(tmp_path / "res"), "--json"]) == 0
     payload = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(payload["results"]) == {"pretrained", "stage1", "stage2"}
+    saved = json.loads((tmp_path / "res" / "finetune.json").read_text())
+    ag = saved["agile"]["results"]["stage2"]
+    assert ag["courses"] == 3 and 0 <= ag["crash_rate"] <= 1 and ag["agility"] == 2.0
+    assert set(saved["agile"]["targets"]) >= {"mean_speed_ge_1_5", "stage2_no_crash", "attitude_error_5x_lower"}
+    sweep = saved["sweep"]["results"]
+    assert set(sweep) == {"pretrained", "stage1", "stage2"} and [r["agility"] for r in sweep["stage1"]] == [1.0, 3.0]
+    md = (tmp_path / "res" / "finetune.md").read_text()
+    assert "## Agile flights (agility 2" in md and "## Speed sweep" in md
+    assert (tmp_path / "res" / "finetune_sweep.png").read_bytes()[:4] == b"\x89PNG"
+    assert main(["finetune", "eval", "--pretrained", init, "--problems", "2", "--waypoints", "--sweep", "1,-2",
+                 "--out-dir", str(tmp_path / "res2")]) == 2  # a bad agility is refused up front
     fl = payload["results"]["stage2"]["flight"]
     assert fl["courses"] == 1 and fl["flights"][0]["waypoints"] == 2
     assert "align_reduction" in payload["targets"]

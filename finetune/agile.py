@@ -1,0 +1,173 @@
+"""Flown evaluation at an agility setting, and the speed sweep (issue 19, item 3).
+
+:func:`fly_courses` plans ``n`` held-out random courses of 2-6 waypoints with a generator at an
+agility (``PlanningUnits.agile``: planning speeds x agility, durations / agility), as ``se3gym fly``
+does (exact-pose refinement, pass-through speed 0.15 m/s x agility), and flies them all at once in
+a :class:`quad_sim.BatchSimulator` under a physics preset (each course its own seeded generator).
+Per model it reports what a user who planned an SE(3) motion gets: crash rate, tracking RMS and
+max, rotor saturation share, the plan's thrust-axis misalignment (angle between the planned body z
+and the thrust direction the translation needs, m (a + g e3)), the planned-vs-flown attitude error,
+course time and mean flown speed. :func:`speed_sweep` repeats that across agility settings for
+several models, for a table and a PNG.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["AGILE_SEED", "SWEEP_KEYS", "fly_courses", "speed_sweep", "sweep_markdown", "sweep_plot"]
+
+#: Course seeds of the agile flights (``random_course(2 + i % 5, seed=AGILE_SEED + i)``); no
+#: training draw uses them.
+AGILE_SEED = 91_000
+#: The aggregate figures of :func:`fly_courses`, in table order.
+SWEEP_KEYS = ("crash_rate", "rms_tracking_error_mean", "max_tracking_error_max", "saturation_share_mean",
+              "align_deg_mean", "attitude_error_deg_mean", "course_time_mean", "mean_speed_mean")
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    c = np.sum(a * b, -1) / np.maximum(np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1), 1e-300)
+    return np.arccos(np.clip(c, -1.0, 1.0))
+
+
+def fly_courses(gen, agility: float, n_courses: int = 50, *, physics: str = "ideal", seed: int = AGILE_SEED,
+                quad=None, threads: int | None = None) -> dict:
+    """Plan and fly ``n_courses`` held-out courses at ``agility`` (module docstring); returns the
+    aggregate figures (:data:`SWEEP_KEYS`) and ``courses`` (one dict per course)."""
+    import torch
+
+    import quad_sim
+    from quad_sim.batch import BatchSimulator
+    from quad_sim.flatness import flat_to_state
+    from se3gym.envs.course import random_course
+    from se3gym.envs.synthesis import plan_course
+    from se3gym.envs.units import PlanningUnits
+
+    if not isinstance(n_courses, int) or n_courses < 1:
+        raise ValueError(f"n_courses must be an int >= 1, got {n_courses!r}")
+    quad = quad_sim.Quadrotor.crazyflie() if quad is None else quad
+    units = PlanningUnits.agile(agility)
+    W = units.metric(quad.params.mass, quad.params.inertia)
+    gen.eval()
+    plans, refs, poses, infeasible = [], [], [], []
+    with torch.no_grad():
+        for i in range(n_courses):
+            course = random_course(2 + i % 5, seed=seed + i)
+            plan = plan_course(course, lambda bd, W_: gen.plan(bd, W_, refine=True, warn=False), W, units,
+                               pass_speed=0.15 * agility)
+            try:
+                ref = plan.reference(dt=0.01)
+            except ValueError:  # a plan the quadrotor cannot follow (heading undefined): a crash
+                ref = None
+            plans.append(plan)
+            refs.append(ref)
+            poses.append(plan.planned_poses(dt=0.01) if ref is not None else None)
+            infeasible.append(ref is None)
+    b = BatchSimulator(n_courses, quad, controller_config=quad_sim.controller_config(physics),
+                       disturbance=quad_sim.preset(physics), threads=threads)
+    for i, ref in enumerate(refs):
+        if ref is not None:
+            b.reset_to_reference(i, ref, rng=np.random.default_rng(seed + i))
+    logs = b.fly(refs, errors="return")
+    out = []
+    p = quad.params
+    for i, (plan, ref, pp, log) in enumerate(zip(plans, refs, poses, logs)):
+        rec = {"waypoints": 2 + i % 5, "course_time": plan.total_time}
+        if ref is None or isinstance(log, Exception) or log is None or len(log) == 0:
+            rec.update(crashed=True, crash_reason="infeasible plan" if ref is None else str(log), rms_tracking_error=math.nan,
+                       max_tracking_error=math.nan, saturation_share=math.nan, align_deg=math.nan,
+                       attitude_error_deg=math.nan, mean_speed=math.nan)
+            out.append(rec)
+            continue
+        t_plan, g_plan = pp
+        with np.errstate(divide="ignore", invalid="ignore"):
+            fs = flat_to_state(ref.x_ddot, ref.x_dddot, ref.x_ddddot, ref.yaw, ref.yaw_dot, ref.yaw_ddot, p.mass,
+                               p.inertia)
+        R_plan = g_plan[:, :3, :3]
+        if len(R_plan) != len(ref):  # (the two grids are the same by construction)
+            j = np.clip(np.searchsorted(t_plan, ref.t - ref.t[0]), 0, len(R_plan) - 1)
+            R_plan = R_plan[j]
+        align = np.degrees(_angle(R_plan[:, :, 2], fs.force))
+        att = np.degrees(log.planned_vs_flown_attitude(t_plan + float(ref.t[0]), g_plan[:, :3, :3]))
+        steps = np.linalg.norm(np.diff(log.position, axis=0), axis=1)
+        rec.update(crashed=bool(log.crashed), crash_reason=log.crash_reason, rms_tracking_error=float(log.rms_position_error),
+                   max_tracking_error=float(log.max_position_error), saturation_share=float(log.saturation_share),
+                   align_deg=float(np.nanmean(align)), attitude_error_deg=float(att.mean()),
+                   mean_speed=float(steps.sum() / max(log.duration, 1e-9)))
+        out.append(rec)
+    col = lambda k: np.array([r[k] for r in out], dtype=float)  # noqa: E731
+    ok = ~col("crashed").astype(bool)
+    flown = lambda k, f: float(f(col(k)[ok])) if ok.any() else math.nan  # noqa: E731
+    return {"agility": float(agility), "physics": physics, "courses": n_courses,
+            "crash_rate": float(np.mean(~ok)),
+            "rms_tracking_error_mean": flown("rms_tracking_error", np.mean),
+            "max_tracking_error_max": flown("max_tracking_error", np.max),
+            "saturation_share_mean": flown("saturation_share", np.mean),
+            "align_deg_mean": flown("align_deg", np.mean),
+            "attitude_error_deg_mean": flown("attitude_error_deg", np.mean),
+            "course_time_mean": float(np.mean(col("course_time"))),
+            "mean_speed_mean": flown("mean_speed", np.mean),
+            "infeasible_plans": int(sum(infeasible)), "courses_detail": out}
+
+
+def speed_sweep(models: dict, agilities, n_courses: int = 50, *, physics: str = "ideal", log=print) -> dict:
+    """:func:`fly_courses` for every model (name -> Generator) at every agility; {name: [results]}."""
+    out = {}
+    for name, gen in models.items():
+        out[name] = []
+        for a in agilities:
+            r = fly_courses(gen, float(a), n_courses, physics=physics)
+            r.pop("courses_detail")
+            out[name].append(r)
+            log(f"{name} agility {a:g}: crash rate {r['crash_rate']:.2f}, rms {1e3 * r['rms_tracking_error_mean']:.1f} mm, "
+                f"speed {r['mean_speed_mean']:.2f} m/s")
+    return out
+
+
+def sweep_markdown(sweep: dict) -> str:
+    from se3gym.results import markdown_table
+
+    rows = []
+    for name, res in sweep.items():
+        for r in res:
+            rows.append([name, r["agility"], r["mean_speed_mean"], r["crash_rate"], 1e3 * r["rms_tracking_error_mean"],
+                         1e3 * r["max_tracking_error_max"], r["saturation_share_mean"], r["align_deg_mean"],
+                         r["attitude_error_deg_mean"], r["course_time_mean"]])
+    return markdown_table(["model", "agility", "mean speed m/s", "crash rate", "RMS mm", "max mm", "sat share",
+                           "align deg", "att err deg", "course s"], rows)
+
+
+def sweep_plot(sweep: dict, path) -> str:
+    """The sweep as a PNG: crash rate, tracking RMS, planned-vs-flown attitude error and saturation
+    against the agility setting, one line per model (mean flown speed on the top axis)."""
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 4, figsize=(15, 3.6))
+    panels = (("crash_rate", "crash rate", 1.0), ("rms_tracking_error_mean", "tracking RMS [mm]", 1e3),
+              ("attitude_error_deg_mean", "planned vs flown attitude [deg]", 1.0),
+              ("saturation_share_mean", "rotor saturation share", 1.0))
+    for ax, (key, label, scale) in zip(axes, panels):
+        for name, res in sweep.items():
+            ax.plot([r["agility"] for r in res], [scale * r[key] for r in res], "o-", ms=3, label=name)
+        ax.set_xlabel("agility (planning time unit 1/agility)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        if key == "rms_tracking_error_mean":
+            ax.set_yscale("log")
+    first = next(iter(sweep.values()))
+    top = axes[0].secondary_xaxis("top")
+    top.set_xticks([r["agility"] for r in first], [f"{r['mean_speed_mean']:.2g}" for r in first], fontsize=7)
+    top.set_xlabel(f"mean speed [m/s] ({next(iter(sweep))})", fontsize=8)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)

@@ -1,0 +1,56 @@
+"""The flown evaluation at an agility setting (finetune.agile): the measures are the flights'."""
+import math
+
+import numpy as np
+import pytest
+
+import quad_sim
+from finetune.agile import fly_courses, sweep_markdown, sweep_plot
+from se3gym.generator.model import Generator
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    from se3gym.paths import ASSETS
+
+    return Generator.load(ASSETS / "generator_quad_stage2.pt").double()
+
+
+def test_fly_courses_measures_the_flights(shipped):
+    gentle, agile = fly_courses(shipped, 1.0, 3), fly_courses(shipped, 3.5, 3)
+    for r in (gentle, agile):
+        assert r["courses"] == 3 and len(r["courses_detail"]) == 3 and r["infeasible_plans"] == 0
+        assert [c["waypoints"] for c in r["courses_detail"]] == [2, 3, 4]
+        assert 0 <= r["crash_rate"] <= 1 and r["mean_speed_mean"] > 0
+    # faster plans: shorter courses, faster flight, larger tracking and attitude errors
+    assert agile["course_time_mean"] < gentle["course_time_mean"] / 2
+    assert agile["mean_speed_mean"] > 2 * gentle["mean_speed_mean"]
+    assert agile["rms_tracking_error_mean"] > gentle["rms_tracking_error_mean"]
+    assert agile["attitude_error_deg_mean"] > gentle["attitude_error_deg_mean"]
+    # one course by hand: the same plan flown alone gives the same tracking figures
+    from se3gym.envs.course import random_course
+    from se3gym.envs.synthesis import plan_course
+    from se3gym.envs.units import PlanningUnits
+    from finetune.agile import AGILE_SEED
+
+    units = PlanningUnits.agile(3.5)
+    quad = quad_sim.Quadrotor.crazyflie()
+    plan = plan_course(random_course(2, seed=AGILE_SEED), lambda bd, W: shipped.plan(bd, W, refine=True, warn=False),
+                       units.metric(quad.params.mass, quad.params.inertia), units, pass_speed=0.15 * 3.5)
+    log = quad_sim.fly(plan.reference(dt=0.01), quad, rng=np.random.default_rng(AGILE_SEED))
+    c0 = agile["courses_detail"][0]
+    assert c0["rms_tracking_error"] == pytest.approx(log.rms_position_error, rel=1e-9)
+    assert c0["course_time"] == pytest.approx(plan.total_time)
+
+
+def test_sweep_table_and_plot(tmp_path):
+    row = {"agility": 1.0, "mean_speed_mean": 0.2, "crash_rate": 0.0, "rms_tracking_error_mean": 1e-4,
+           "max_tracking_error_max": 3e-4, "saturation_share_mean": 0.0, "align_deg_mean": 1.0,
+           "attitude_error_deg_mean": 1.0, "course_time_mean": 10.0}
+    sweep = {"a": [row, dict(row, agility=3.0, crash_rate=0.5)], "b": [row, dict(row, agility=3.0, rms_tracking_error_mean=math.nan)]}
+    md = sweep_markdown(sweep)
+    assert md.count("\n") == 5 and "| a | 3 |" in md
+    png = sweep_plot(sweep, tmp_path / "s.png")
+    assert open(png, "rb").read(4) == b"\x89PNG"
+    with pytest.raises(ValueError, match="n_courses"):
+        fly_courses(None, 1.0, 0)
