@@ -38,6 +38,8 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
                    help="checkpoint every N steps (0: never; default 2000)")
     t.add_argument("--out", default="runs/rl", help="output folder")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    t.add_argument("--tensorboard", action="store_true",
+                   help="also write TensorBoard logs to OUT/logs (needs: pip install tensorboard)")
     t.add_argument("--init", default=None, help="continue training this saved model (fine-tuning)")
     t.add_argument("--n-steps", type=int_range(1), default=None, help="PPO rollout length per env (default 128)")
     t.add_argument("--batch-size", type=int_range(1), default=None, help="PPO/SAC minibatch size (default 64 / 128)")
@@ -114,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
             ("generator", "generator"), ("eval_freq", "eval_freq"), ("n_eval_episodes", "eval_episodes"),
             ("checkpoint_freq", "checkpoint_freq"), ("init", "init")) if getattr(args, flag) is not None}
         cfg = dataclasses.replace(cfg, **given, env={**cfg.env, **env}, out_dir=args.out,
-                                  progress_bar=not args.no_progress)
+                                  progress_bar=not args.no_progress, tensorboard=cfg.tensorboard or args.tensorboard)
         import torch
 
         torch.set_num_threads(cfg.torch_threads)  # this process's threads: set by the command

@@ -46,6 +46,8 @@ class TrainConfig:
         checkpoint_freq: save a checkpoint every this many steps; 0 disables.
         out_dir: output folder.
         progress_bar: SB3's progress bar (needs tqdm and rich).
+        tensorboard: also write TensorBoard event files to ``logs/`` (``pip install tensorboard``,
+            or the ``se3gym[tensorboard]`` extra; ``tensorboard --logdir OUT/logs``).
         torch_threads: torch threads per process.
         init: start from this saved model (same algo) instead of a fresh zero-residual one.
     """
@@ -63,6 +65,7 @@ class TrainConfig:
     checkpoint_freq: int = 2_000
     out_dir: str = "runs/rl"
     progress_bar: bool = True
+    tensorboard: bool = False
     torch_threads: int = 1
     init: str | None = None
 
@@ -77,6 +80,12 @@ class TrainConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 0:
                 raise ValueError(f"TrainConfig.{name} must be an int >= 0, got {v!r}")
+        if self.tensorboard:
+            import importlib.util
+
+            if importlib.util.find_spec("tensorboard") is None:
+                raise ValueError("TrainConfig.tensorboard needs the tensorboard package: pip install tensorboard "
+                                 "(or se3gym[tensorboard])")
         if self.vec_env not in ("batched", "subproc"):
             raise ValueError(f"TrainConfig.vec_env must be 'batched' or 'subproc', got {self.vec_env!r}")
         from se3gym.envs.waypoints import WaypointsConfig
@@ -236,7 +245,8 @@ def train(cfg: TrainConfig, policy: PolicyConfig | None = None) -> Path:
             model.set_random_seed(cfg.seed)
         from stable_baselines3.common.logger import configure
 
-        model.set_logger(configure(str(out / "logs"), ["csv"]))  # logs/progress.csv, one row per rollout
+        formats = ["csv"] + (["tensorboard"] if cfg.tensorboard else [])
+        model.set_logger(configure(str(out / "logs"), formats))  # logs/progress.csv, one row per rollout
         model.learn(total_timesteps=steps, callback=callbacks, progress_bar=cfg.progress_bar,
                     reset_num_timesteps=cfg.init is None)
         final = out / f"{cfg.algo}_final.zip"

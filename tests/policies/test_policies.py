@@ -207,3 +207,15 @@ def test_rl_train_from_a_config_with_flag_overrides(ckpt, tmp_path):
     saved = json.loads((out / "train_config.json").read_text())
     assert saved["train"]["timesteps"] == 8 and saved["train"]["n_envs"] == 2 and saved["policy"]["ppo_n_steps"] == 4
     assert saved["train"]["env"] == {"n_waypoints": 1} and saved["effective_timesteps"] == 8
+
+
+def test_tensorboard_logging_needs_its_package():
+    import importlib.util
+
+    from policies.train import TrainConfig
+
+    if importlib.util.find_spec("tensorboard") is None:
+        with pytest.raises(ValueError, match="pip install tensorboard"):
+            TrainConfig(tensorboard=True)
+    else:
+        assert TrainConfig(tensorboard=True).tensorboard
