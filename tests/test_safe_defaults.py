@@ -28,7 +28,9 @@ README_COMMANDS = [
     "finetune stage1 --config assets/configs/finetune_stage1.toml --steps 1 --batch 4 --no-progress",
     "finetune stage2 --config assets/configs/finetune_stage2.toml --steps 1 --batch 4 --no-progress",
     "finetune eval --problems 2 --waypoints --agile-courses 1 --sweep 1 --sweep-courses 1",
-    "rl train --algo ppo --timesteps 8 --n-steps 8 --batch-size 8 --eval-freq 0 --checkpoint-freq 0 --no-progress",
+    "rl train --config assets/configs/rl_ppo.toml --timesteps 8 --n-envs 2 --n-steps 4 --batch-size 8 --eval-freq 0 "
+    "--checkpoint-freq 0 --no-progress",
+    "rl curve --run runs/rl",
     "rl eval --episodes 1 --n-waypoints 1",
     "primitives --n 1 --no-rrd",
     "bench env --steps 1",
@@ -47,7 +49,7 @@ def test_readme_lists_the_commands_tested_here():
     for cmd in ("se3gym data --out runs/data", "se3gym train --config assets/configs/pretrain.toml",
                 "se3gym finetune stage1 --config assets/configs/finetune_stage1.toml",
                 "se3gym finetune stage2 --config assets/configs/finetune_stage2.toml", "se3gym finetune eval",
-                "se3gym rl train --algo ppo", "se3gym rl eval", "se3gym primitives", "se3gym bench"):
+                "se3gym rl train --config assets/configs/rl_ppo.toml", "se3gym rl eval", "se3gym rl curve --run runs/rl", "se3gym primitives", "se3gym bench"):
         assert cmd in readme, cmd
 
 

@@ -22,12 +22,12 @@ def _pair(n, mode, **kw):
 
 
 @pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
-@pytest.mark.parametrize("physics", ["ideal", "realistic"])
-def test_lanes_fly_the_single_envs_episodes(mode, physics):
+@pytest.mark.parametrize("physics, replan", [("ideal", None), ("realistic", None), ("ideal", 0.4)])
+def test_lanes_fly_the_single_envs_episodes(mode, physics, replan):
     """Same seeds, same actions: the vector env's observations, rewards, ends and autoresets are
     SyncVectorEnv's over N single envs (to the float32 rounding of the batched network), through
-    episode ends and autoresets (short episodes: 2 waypoints, 3 tries each)."""
-    v, s = _pair(3, mode, physics=physics)
+    episode ends and autoresets (short episodes: 2 waypoints, 3 tries each), with replanning too."""
+    v, s = _pair(3, mode, physics=physics, replan_fraction=replan)
     (o1, _), (o2, _) = v.reset(seed=7), s.reset(seed=7)
     np.testing.assert_allclose(o1, o2, rtol=1e-4, atol=1e-4)
     rng = np.random.default_rng(0)
