@@ -125,6 +125,11 @@ def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, wa
                 payload["agile"]["results"][name] = r
                 log(f"{name} at agility {agility:g}: crash rate {r['crash_rate']:.2f}, rms "
                     f"{1e3 * r['rms_tracking_error_mean']:.1f} mm, attitude error {r['attitude_error_deg_mean']:.2f} deg")
+        if agile_courses and "stage2" in models and physics == "ideal":  # the targets' model in the lab world too
+            r = fly_courses(models["stage2"], agility, agile_courses, physics="realistic")
+            payload["agile"]["results"]["stage2 (realistic)"] = r
+            log(f"stage2 at agility {agility:g}, realistic physics: crash rate {r['crash_rate']:.2f}, rms "
+                f"{1e3 * r['rms_tracking_error_mean']:.1f} mm")
         payload["agile"]["targets"] = agile_targets(payload["agile"]["results"])
         if sweep:
             payload["sweep"] = {"agility": list(sweep), "courses": sweep_courses, "physics": physics,
@@ -194,7 +199,8 @@ def markdown(payload: dict) -> str:
         from finetune.agile import SWEEP_KEYS
 
         an = list(ag["results"])
-        lines += ["", f"## Agile flights (agility {ag['agility']:g}, `{ag['physics']}` physics)", "",
+        lines += ["", f"## Agile flights (agility {ag['agility']:g}, `{ag['physics']}` physics; the last column "
+                  "`realistic` where named so)", "",
                   f"{ag['courses']} held-out random courses of 2-6 waypoints (seeds {ag['seed']}..), planned as "
                   "`se3gym fly --agility` plans them (refined) and flown together in a `BatchSimulator`. "
                   "`align_deg`: angle between the plan's body z and the thrust direction its translation needs; "
