@@ -465,6 +465,16 @@ if _NUMBA:
             u2[i] = (F2[i] - n2 * u[i] - 2.0 * n1 * u1[i]) / n
 
     @njit
+    def _vee_rt(R, k, Q, S, out):
+        """out[k] = vee(R[k]^T Q) (S: scratch)."""
+        for r in range(3):
+            for c in range(3):
+                S[r, c] = R[k, 0, r] * Q[0, c] + R[k, 1, r] * Q[1, c] + R[k, 2, r] * Q[2, c]
+        out[k, 0] = 0.5 * (S[2, 1] - S[1, 2])
+        out[k, 1] = 0.5 * (S[0, 2] - S[2, 0])
+        out[k, 2] = 0.5 * (S[1, 0] - S[0, 1])
+
+    @njit
     def flat_state(a, j, s, yaw, yd, ydd, mass, g, J, R, W, WD, thrust, M, F):
         """quad_sim.flatness.flat_to_state for N samples (its formulas, per sample): inputs a, j, s
         (N, 3), yaw, yd, ydd (N,); J (3, 3); outputs R (N, 3, 3), W, WD, M, F (N, 3), thrust (N,)."""
@@ -473,6 +483,7 @@ if _NUMBA:
         w, w1, w2 = np.empty(3), np.empty(3), np.empty(3)
         b2, b21, b22 = np.empty(3), np.empty(3), np.empty(3)
         R1, R2 = np.empty((3, 3)), np.empty((3, 3))
+        S, Jw = np.empty((3, 3)), np.empty(3)
         for k in range(a.shape[0]):
             for i in range(3):
                 Fv[i] = mass * (a[k, i] + g * (1.0 if i == 2 else 0.0))
@@ -510,15 +521,8 @@ if _NUMBA:
                 R1[i, 0], R1[i, 1], R1[i, 2] = b11[i], b21[i], b31[i]
                 R2[i, 0], R2[i, 1], R2[i, 2] = b12[i], b22[i], b32[i]
             # omega = vee(R^T R1), omega_dot = vee(R^T R2); vee(S) = 0.5 (S21 - S12, S02 - S20, S10 - S01)
-            for out, Q in ((W, R1), (WD, R2)):
-                S = np.empty((3, 3))
-                for r in range(3):
-                    for c in range(3):
-                        S[r, c] = R[k, 0, r] * Q[0, c] + R[k, 1, r] * Q[1, c] + R[k, 2, r] * Q[2, c]
-                out[k, 0] = 0.5 * (S[2, 1] - S[1, 2])
-                out[k, 1] = 0.5 * (S[0, 2] - S[2, 0])
-                out[k, 2] = 0.5 * (S[1, 0] - S[0, 1])
-            Jw = np.empty(3)
+            _vee_rt(R, k, R1, S, W)
+            _vee_rt(R, k, R2, S, WD)
             for i in range(3):
                 Jw[i] = W[k, 0] * J[i, 0] + W[k, 1] * J[i, 1] + W[k, 2] * J[i, 2]
             cx = _cross(W[k, 0], W[k, 1], W[k, 2], Jw[0], Jw[1], Jw[2])

@@ -331,11 +331,10 @@ class Simulator:
     # --- flying --------------------------------------------------------------------------------
     def _noise(self, K: int):
         """Sensor noise of K samples, drawn from the simulator's generator in a fixed order
-        (position, velocity, attitude, rates), None where the std is 0."""
+        (position, velocity, attitude, rates; nothing is drawn for a std of 0), None where the std is 0."""
         dist = self.disturbance
-        z = [self._rng.standard_normal((K, 3)) for _ in range(4)]
         stds = (dist.position_noise, dist.velocity_noise, dist.attitude_noise, dist.rate_noise)
-        n_x, n_v, n_R, n_w = (std * zi if std > 0 else None for std, zi in zip(stds, z))
+        n_x, n_v, n_R, n_w = (std * self._rng.standard_normal((K, 3)) if std > 0 else None for std in stds)
         return n_x, n_v, (None if n_R is None else so3_exp(n_R)), n_w
 
     def fly(self, reference: FlatReference) -> FlightLog:

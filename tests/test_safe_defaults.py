@@ -95,7 +95,7 @@ def test_rl_eval_compares_the_shipped_policy_by_default(tmp_path, monkeypatch):
 
     def fake_evaluate(policy, generator, **kw):  # records what the command would evaluate
         seen.update(policy=policy, out=kw["out_dir"])
-        return {"comparison": {}, "n_episodes": 1, "summaries": {}}
+        return {"n_episodes": 1, "presets": {}}
 
     monkeypatch.setattr("policies.evaluate.evaluate", fake_evaluate)
     monkeypatch.chdir(tmp_path)
@@ -177,7 +177,7 @@ def test_one_list_syntax_for_families():
 
 
 def test_help_shows_defaults(capsys):
-    for argv, needle in ((["rl", "train", "--help"], "(default: 10000)"), (["rl", "eval", "--help"], "(default: 50)"),
+    for argv, needle in ((["rl", "train", "--help"], "(default 10000;"), (["rl", "eval", "--help"], "(default: 100)"),
                          (["fly", "--help"], "(default: flight.rrd)"), (["bench", "flight", "--help"], "runs/bench"),
                          (["finetune", "eval", "--help"], "runs/finetune_eval")):
         with pytest.raises(SystemExit) as exc:
