@@ -219,3 +219,19 @@ def test_tensorboard_logging_needs_its_package():
             TrainConfig(tensorboard=True)
     else:
         assert TrainConfig(tensorboard=True).tensorboard
+
+
+@pytest.mark.slow
+def test_the_shipped_recipe_learns(tmp_path):
+    """The shipped policy's recipe (assets/configs/rl_ppo.toml: 64 batched lanes on the default agile,
+    realistic task), cut to 24k segments (~3 min here): the training episodes' crash rate falls and
+    their return rises between the first and the last 1000 episodes (the full run: docs/results/rl_curve.png)."""
+    from policies.curve import load_episodes
+
+    out = tmp_path / "run"
+    assert main(["rl", "train", "--config", "assets/configs/rl_ppo.toml", "--timesteps", "24576", "--eval-freq", "0",
+                 "--checkpoint-freq", "0", "--out", str(out), "--no-progress"]) == 0
+    ep = load_episodes(out)
+    first, last = slice(0, 1000), slice(-1000, None)
+    assert ep["crashed"][last].mean() < ep["crashed"][first].mean() - 0.03
+    assert ep["return"][last].mean() > ep["return"][first].mean() + 0.5
