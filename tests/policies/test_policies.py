@@ -235,3 +235,15 @@ def test_the_shipped_recipe_learns(tmp_path):
     first, last = slice(0, 1000), slice(-1000, None)
     assert ep["crashed"][last].mean() < ep["crashed"][first].mean() - 0.03
     assert ep["return"][last].mean() > ep["return"][first].mean() + 0.5
+
+
+def test_the_sac_config_trains_on_the_batched_lanes(ckpt, tmp_path):
+    """assets/configs/rl_sac.toml with a tiny budget: SAC on the batched vector env (its learning
+    starts after 1024 steps, so this checks the wiring and the records)."""
+    out = tmp_path / "sac"
+    assert main(["rl", "train", "--config", "assets/configs/rl_sac.toml", "--timesteps", "64", "--n-envs", "4",
+                 "--generator", str(ckpt), "--n-waypoints", "1", "--eval-freq", "0", "--checkpoint-freq", "32",
+                 "--out", str(out), "--no-progress"]) == 0
+    model = load_model(out / "sac_final.zip")
+    assert type(model).__name__ == "SAC" and model.num_timesteps == 64
+    assert list((out / "checkpoints").glob("sac_*_steps.zip")) and not list((out / "checkpoints").glob("*.partial.zip"))
