@@ -26,11 +26,6 @@ SWEEP_KEYS = ("crash_rate", "rms_tracking_error_mean", "max_tracking_error_max",
               "align_deg_mean", "attitude_error_deg_mean", "course_time_mean", "mean_speed_mean")
 
 
-def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    c = np.sum(a * b, -1) / np.maximum(np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1), 1e-300)
-    return np.arccos(np.clip(c, -1.0, 1.0))
-
-
 def fly_courses(gen, agility: float, n_courses: int = 50, *, physics: str = "ideal", seed: int = AGILE_SEED,
                 quad=None, threads: int | None = None) -> dict:
     """Plan and fly ``n_courses`` held-out courses at ``agility`` (module docstring); returns the
@@ -41,6 +36,7 @@ def fly_courses(gen, agility: float, n_courses: int = 50, *, physics: str = "ide
     from quad_sim.batch import BatchSimulator
     from quad_sim.flatness import flat_to_state
     from se3gym.envs.course import random_course
+    from se3gym.envs.segment import _angle_between
     from se3gym.envs.synthesis import plan_course
     from se3gym.envs.units import PlanningUnits
 
@@ -88,7 +84,7 @@ def fly_courses(gen, agility: float, n_courses: int = 50, *, physics: str = "ide
         if len(R_plan) != len(ref):  # (the two grids are the same by construction)
             j = np.clip(np.searchsorted(t_plan, ref.t - ref.t[0]), 0, len(R_plan) - 1)
             R_plan = R_plan[j]
-        align = np.degrees(_angle(R_plan[:, :, 2], fs.force))
+        align = np.degrees(_angle_between(R_plan[:, :, 2], fs.force))
         att = np.degrees(log.planned_vs_flown_attitude(t_plan + float(ref.t[0]), g_plan[:, :3, :3]))
         steps = np.linalg.norm(np.diff(log.position, axis=0), axis=1)
         rec.update(crashed=bool(log.crashed), crash_reason=log.crash_reason, rms_tracking_error=float(log.rms_position_error),

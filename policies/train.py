@@ -116,7 +116,7 @@ def load_config(path: str | Path) -> tuple[TrainConfig, PolicyConfig]:
     out = []
     for cls, table in ((TrainConfig, "train"), (PolicyConfig, "policy")):
         vals = dict(d.get(table, {}))
-        bad = set(vals) - {f.name for f in dataclasses.fields(cls)} - ({"env"} if cls is TrainConfig else set())
+        bad = set(vals) - {f.name for f in dataclasses.fields(cls)}
         if bad:
             raise ValueError(f"{path}: unknown [{table}] keys {sorted(bad)}")
         if cls is TrainConfig:

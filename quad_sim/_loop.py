@@ -43,7 +43,7 @@ try:  # numba is a dependency; without it the Python loop runs
 except ImportError:  # pragma: no cover - exercised only where numba is missing
     _NUMBA = False
 
-__all__ = ["available", "data_offsets", "fly_many", "unavailable_reason", "LOOPS", "default_loop"]
+__all__ = ["available", "data_offsets", "fly_logs", "fly_many", "kernel", "unavailable_reason", "LOOPS", "default_loop"]
 
 #: The flight loops: ``"compiled"`` (this module) and ``"python"`` (the numpy reference).
 LOOPS = ("compiled", "python")
@@ -127,6 +127,12 @@ def unavailable_reason() -> str | None:
     except Exception as exc:  # any failure means: use the Python loop
         return f"{type(exc).__name__}: {exc}"
     return None
+
+
+def kernel(name: str):
+    """The compiled kernel ``name`` of this module, or None where numba is missing (the caller then
+    runs its numpy form)."""
+    return globals()[name] if _NUMBA else None
 
 
 def available() -> bool:
@@ -562,7 +568,7 @@ LOG_COLUMNS = (("position", (3,)), ("velocity", (3,)), ("quat_wxyz", (4,)), ("ro
                ("body_rates", (3,)), ("rotor_speed", (4,)), ("desired_rotation", (3, 3)), ("thrust", ()),
                ("moment", (3,)), ("rotor_thrust_cmd", (4,)), ("rotor_speed_cmd", (4,)), ("e_R", (3,)),
                ("e_omega", (3,)), ("saturated", ()), ("aero_force", (3,)))
-LOG_WIDTH = 57
+LOG_WIDTH = sum(math.prod(shape) for _, shape in LOG_COLUMNS)  # 57
 
 
 def _controller_pack(controller):
@@ -584,6 +590,15 @@ def _controller_pack(controller):
     mats[2][:, :2] = np.asarray(p.rotor_xy, dtype=float)
     mats[3][0] = controller._w_hover
     return C, G, mats
+
+
+def fly_logs(sims, preps, controller, threads: int = 1) -> list:
+    """:func:`fly_many`, each flight closed by its simulator (``Simulator._finish``): the logs."""
+    if not sims:
+        return []
+    return [s._finish(p, L, saturated, n_done, k, reason, p.wind, aero_log)
+            for s, p, (L, saturated, n_done, k, reason, aero_log) in zip(sims, preps,
+                                                                        fly_many(sims, preps, controller, threads))]
 
 
 def fly_many(sims, preps, controller, threads: int = 1):
@@ -665,7 +680,7 @@ def fly_many(sims, preps, controller, threads: int = 1):
                        hist[j, r_, 15:18].copy()) for r_ in range(int(state[j, 7]))]
         cols, c0 = {}, 0
         for name, shape in LOG_COLUMNS:
-            width = int(np.prod(shape)) if shape else 1
+            width = math.prod(shape)
             block = L[j, :K, c0 : c0 + width]
             cols[name] = block.reshape((K,) + shape) if shape else block[:, 0]
             c0 += width

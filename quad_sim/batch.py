@@ -134,23 +134,22 @@ class BatchSimulator:
             # a pipeline: each thread prepares its share of the vehicles (numpy, mostly under the GIL)
             # and flies it (compiled, without the GIL), so one thread's flights overlap another's
             # preparation. Each vehicle's draws come from its own generator: threads change nothing.
-            from quad_sim._loop import fly_many
+            from quad_sim._loop import fly_logs
 
             def chunk(part):
                 prepared = [(i, prepare(i)) for i in part]
                 ok = [(i, p) for i, p in prepared if not isinstance(p, Exception)]
-                res = fly_many([self.sims[i] for i, _ in ok], [p for _, p in ok], self.controller, 1) if ok else []
-                return prepared, ok, res
+                return prepared, ok, fly_logs([self.sims[i] for i, _ in ok], [p for _, p in ok], self.controller)
 
             # a few chunks per thread, so that flights start while other chunks are still prepared
             parts = [list(a) for a in np.array_split(np.array(idx), min(4 * self.threads, len(idx)))]
             with ThreadPoolExecutor(min(self.threads, len(parts))) as pool:
-                for prepared, ok, res in pool.map(chunk, parts):
+                for prepared, ok, flown in pool.map(chunk, parts):
                     for i, p in prepared:
                         if isinstance(p, Exception):
                             logs[i] = p
-                    for (i, p), (L, saturated, n_done, k, reason, aero_log) in zip(ok, res):
-                        logs[i] = self.sims[i]._finish(p, L, saturated, n_done, k, reason, p.wind, aero_log)
+                    for (i, _), log in zip(ok, flown):
+                        logs[i] = log
             return logs
         if self.loop == "compiled" and self.threads > 1 and len(idx) > 1:
             # each vehicle's draws come from its own generator: preparing in threads changes nothing
@@ -170,11 +169,10 @@ class BatchSimulator:
         if m == 0:
             return logs
         if self.loop == "compiled":  # each vehicle's whole flight compiled; vehicles split over threads
-            from quad_sim._loop import fly_many
+            from quad_sim._loop import fly_logs
 
-            for j, (res, s, i) in enumerate(zip(fly_many(sims, preps, self.controller, self.threads), sims, idx)):
-                L, saturated, n_done, k, reason, aero_log = res
-                logs[i] = s._finish(preps[j], L, saturated, n_done, k, reason, preps[j].wind, aero_log)
+            for i, log in zip(idx, fly_logs(sims, preps, self.controller, self.threads)):
+                logs[i] = log
             return logs
         c = self.controller
         K = np.array([p.K for p in preps])

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from quad_sim._loop import kernel
 from quad_sim.model import GRAVITY
 from quad_sim.so3np import cross, vee
 
@@ -170,13 +171,7 @@ def flat_to_state(x_ddot, x_dddot, x_ddddot, yaw, yaw_dot, yaw_ddot, mass: float
     return FlatState(R=R, omega=omega, omega_dot=omega_dot, thrust=thrust, moment=moment, force=F)
 
 
-def _compiled_flat_state():
-    from quad_sim import _loop
-
-    return _loop.flat_state if _loop._NUMBA else None
-
-
-_flat_kernel = _compiled_flat_state()
+_flat_kernel = kernel("flat_state")
 
 
 def _position_jets(omega_jet: list[np.ndarray], v_jet: list[np.ndarray]) -> list[np.ndarray]:

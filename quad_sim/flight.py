@@ -346,10 +346,9 @@ class Simulator:
         """
         p = self._prepare(reference)
         if self.loop == "compiled":
-            from quad_sim._loop import fly_many
+            from quad_sim._loop import fly_logs
 
-            (L, saturated, n_done, k, reason, aero_log), = fly_many([self], [p], self.controller)
-            return self._finish(p, L, saturated, n_done, k, reason, p.wind, aero_log)
+            return fly_logs([self], [p], self.controller)[0]
         K, ref, ff = p.K, p.ref, p.ff
         n_x, n_v, E_R, n_w, motor_n, wind = p.n_x, p.n_v, p.E_R, p.n_w, p.motor_n, p.wind
         dt_control, controller, dist = self.dt_control, self.controller, self.disturbance

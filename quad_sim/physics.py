@@ -35,6 +35,8 @@ from functools import lru_cache
 import numpy as np
 from scipy.linalg import expm, solve_continuous_lyapunov
 
+from quad_sim._loop import kernel
+
 __all__ = ["Aero", "Gusts", "Randomization", "Turbulence", "Wind", "WindProcess", "aero_wrench", "aero_wrench_batch",
            "dryden_psd"]
 
@@ -303,13 +305,7 @@ class WindProcess:
         return out
 
 
-def _filter_kernel():
-    from quad_sim import _loop
-
-    return _loop.linear_filter if _loop._NUMBA else None
-
-
-_compiled_filter = _filter_kernel()
+_compiled_filter = kernel("linear_filter")
 
 
 @dataclass(frozen=True, kw_only=True)

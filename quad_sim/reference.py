@@ -12,6 +12,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from quad_sim._loop import kernel
+
 __all__ = ["FlatReference", "hover", "step", "min_jerk", "figure_eight", "circle"]
 
 _VEC = ("x", "x_dot", "x_ddot", "x_dddot", "x_ddddot")
@@ -30,16 +32,10 @@ def _hermite(t: np.ndarray, y: np.ndarray, dy: np.ndarray, tq: np.ndarray) -> np
             + (-2 * s3 + 3 * s2) * y[i + 1] + (s3 - s2) * h * dy[i + 1])
 
 
-def _compiled_resample():
-    from quad_sim import _loop
-
-    return _loop.hermite_resample if _loop._NUMBA else None
-
-
 #: Columns of a packed reference (x, x_dot, x_ddot, x_dddot, x_ddddot, yaw, yaw_dot, yaw_ddot):
 #: cubic Hermite where the next derivative is there, linear for the last of each chain.
 _HERMITE_COLUMNS = np.array([True] * 12 + [False] * 3 + [True, True, False])
-_resample_kernel = _compiled_resample()
+_resample_kernel = kernel("hermite_resample")
 
 
 def _linear(t: np.ndarray, y: np.ndarray, tq: np.ndarray) -> np.ndarray:

@@ -177,7 +177,7 @@ def run(args: argparse.Namespace) -> int:
         "wall_s": {"plan": plan_s, "fly": fly_s},
     }
     if args.png:
-        summary["png"] = str(plot_flight(log, plan.goals, args.png, plan_poses=(t_plan, g_plan)))
+        summary["png"] = str(plot_flight(log, plan.goals, args.png, plan_poses=(t_plan, g_plan), attitude_deg=att))
     _print_table(summary)
     outputs.wrote(rrd, summary.get("png"))
     if args.spawn and rrd:
@@ -212,11 +212,12 @@ def _print_table(s: dict) -> None:
         print(f"  watch it: rerun {s['rrd']}")
 
 
-def plot_flight(log, goals: np.ndarray, path: Path, plan_poses=None, n_frames: int = 10) -> Path:
+def plot_flight(log, goals: np.ndarray, path: Path, plan_poses=None, attitude_deg=None, n_frames: int = 10) -> Path:
     """Save a picture of a flight: the path in 3D with the waypoints and, given ``plan_poses`` (the
     plan's times and (M, 4, 4) poses on the flight's clock), body frames (x red, y green, z blue
     triads) of the plan (thin) and of the flight (thick) at ``n_frames`` instants; then the
-    position error and the planned-vs-flown attitude error over time."""
+    position error and the planned-vs-flown attitude error over time (``attitude_deg``, per
+    sample; computed from ``plan_poses`` when not given)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -251,7 +252,8 @@ def plot_flight(log, goals: np.ndarray, path: Path, plan_poses=None, n_frames: i
     ax2.set_title(f"RMS {1e3 * log.rms_position_error:.2f} mm, max {1e3 * log.max_position_error:.2f} mm")
     ax2.grid(alpha=0.3)
     if with_att:
-        att = np.degrees(log.planned_vs_flown_attitude(plan_poses[0], plan_poses[1][:, :3, :3]))
+        att = attitude_deg if attitude_deg is not None else \
+            np.degrees(log.planned_vs_flown_attitude(plan_poses[0], plan_poses[1][:, :3, :3]))
         ax3 = fig.add_subplot(1, 3, 3)
         ax3.plot(log.t, att, color="tab:purple")
         ax3.set_xlabel("time [s]"), ax3.set_ylabel("planned vs flown attitude [deg]")

@@ -139,7 +139,7 @@ class SE3WaypointsVectorEnv(VectorEnv):
         """Run the lanes' processes in lock-step to their ends; {lane: return value}."""
         done, pending = {}, {}
         for i, proc in procs.items():
-            self._advance(i, proc, None, None, pending, done, first=True)
+            self._advance(i, proc, None, pending, done)
         while pending:
             by_kind = {"propose": [], "reference": [], "fly": []}
             for i, (kind, payload, _) in pending.items():
@@ -148,20 +148,15 @@ class SE3WaypointsVectorEnv(VectorEnv):
                        **self._serve_flights(by_kind["fly"])}
             current, pending = pending, {}
             for i, (_, _, proc) in current.items():
-                r = results[i]
-                self._advance(i, proc, None if isinstance(r, Exception) else r, r if isinstance(r, Exception) else None,
-                              pending, done)
+                self._advance(i, proc, results[i], pending, done)
         return done
 
     @staticmethod
-    def _advance(i, proc, result, error, pending, done, first: bool = False) -> None:
+    def _advance(i, proc, result, pending, done) -> None:
+        """Give lane i's process its result (an exception is thrown in; None starts a new process)
+        and file its next request in ``pending``, or its return value in ``done``."""
         try:
-            if first:
-                kind, payload = next(proc)
-            elif error is not None:
-                kind, payload = proc.throw(error)
-            else:
-                kind, payload = proc.send(result)
+            kind, payload = proc.throw(result) if isinstance(result, Exception) else proc.send(result)
             pending[i] = (kind, payload, proc)
         except StopIteration as stop:
             done[i] = stop.value
