@@ -45,6 +45,10 @@ def build_parser(p: argparse.ArgumentParser) -> None:
     e.add_argument("--stage1", default=str(ASSETS / "generator_quad_stage1.pt"))
     e.add_argument("--stage2", default=str(ASSETS / "generator_quad_stage2.pt"))
     e.add_argument("--problems", type=int_range(1), default=256, help="held-out problems")
+    e.add_argument("--config", default=None,
+                   help="stage-2 config whose [data] draws the held-out problems and whose [quad] limits "
+                        "count the violations (e.g. assets/configs/finetune_stage2_agile.toml; default: the "
+                        "gentle ranges and limits)")
     e.add_argument("--waypoints", type=int, nargs="*", default=[2, 3, 4, 5, 6],
                    help="one course per entry, with that many waypoints (default 2 3 4 5 6; none: no flights)")
     e.add_argument("--agile-courses", type=int_range(0), default=50,
@@ -90,8 +94,15 @@ def run(args: argparse.Namespace) -> int:
         paths = {k: getattr(args, k) for k in ("pretrained", "stage1", "stage2") if Path(getattr(args, k)).is_file()}
         if not paths:
             raise FileNotFoundError(f"none of the checkpoints exists: {args.pretrained}, {args.stage1}, {args.stage2}")
+        data = limits = None
+        if args.config is not None:
+            import quad_sim
+            from finetune.stage2 import load_stage2
+
+            cfg = load_stage2(args.config)
+            data, limits = cfg.data, cfg.quad.limits(quad_sim.Quadrotor.crazyflie().params)
         payload = evaluate_checkpoints(paths, n_problems=args.problems, waypoints=tuple(args.waypoints),
-                                       out_dir=args.out_dir, agile_courses=args.agile_courses, agility=args.agility,
+                                       data=data, limits=limits, out_dir=args.out_dir, agile_courses=args.agile_courses, agility=args.agility,
                                        sweep=sweep, sweep_courses=args.sweep_courses, physics=args.physics)
         if args.json:
             print(json.dumps({k: payload[k] for k in ("results", "targets")}, default=float))

@@ -54,7 +54,11 @@ class QuadDataConfig:
             ``Limits`` (planning units) [-].
         check_points: samples along the curve checked against the quadrotor limits.
         phases: phases drawn, in equal shares.
-        units: the planning length unit.
+        units: the planning units (length and time: ``PlanningUnits.agile(a)`` poses flights ``a``
+            times faster than the gentle regime as the same planning problems).
+        omega_max, tilt_max_deg: body-rate [rad/s] and tilt [deg] bounds of the feasibility filter
+            (with the thrust and moment bounds of ``QuadLimits.from_params``); an explicit
+            ``limits`` argument of :func:`sample_quad_problems` replaces them.
     """
 
     T_range: tuple[float, float] = (1.5, 4.0)
@@ -70,6 +74,8 @@ class QuadDataConfig:
     check_points: int = 33
     phases: tuple[str, ...] = PHASES
     units: PlanningUnits = field(default_factory=PlanningUnits)
+    omega_max: float = 3.0
+    tilt_max_deg: float = 30.0
 
     def __post_init__(self) -> None:
         lo, hi = (float(x) for x in self.T_range)
@@ -77,7 +83,7 @@ class QuadDataConfig:
             raise ValueError(f"T_range must be 0 < lo <= hi [s], got {self.T_range}")
         object.__setattr__(self, "T_range", (lo, hi))
         for name in ("displacement", "v_max", "a_max", "jerk_max", "snap_max", "yaw_change",
-                     "yaw_rate_max", "yaw_acc_max", "boundary_fraction"):
+                     "yaw_rate_max", "yaw_acc_max", "boundary_fraction", "omega_max", "tilt_max_deg"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"QuadDataConfig.{name} must be a finite number > 0, got {v!r}")
@@ -209,7 +215,7 @@ def sample_quad_problems(n: int, params, cfg: QuadDataConfig | None = None, seed
     if dtype not in (torch.float32, torch.float64):
         raise ValueError(f"dtype must be float32 or float64, got {dtype}")
     cfg = cfg or QuadDataConfig()
-    lim = limits or QuadLimits.from_params(params)
+    lim = limits or QuadLimits.from_params(params, omega_max=cfg.omega_max, tilt_max_deg=cfg.tilt_max_deg)
     glim = gen_limits or Limits()
     rng = np.random.default_rng(seed)
     u = np.linspace(0.0, 1.0, cfg.check_points)

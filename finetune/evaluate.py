@@ -17,6 +17,8 @@ Results go to ``OUT_DIR/finetune.{md,json}`` when ``out_dir`` is given (``se3gym
 """
 from __future__ import annotations
 
+import math
+
 import time
 from pathlib import Path
 
@@ -113,6 +115,8 @@ def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, wa
             + (f", rms {1e3 * res['flight']['rms_tracking_error_mean']:.1f} mm, crash rate "
                f"{res['flight']['crash_rate']:.2f}" if waypoints else ""))
     payload = {"n_problems": n_problems, "held_out_seed": HELD_OUT_SEED, "waypoints": list(waypoints),
+               "data": {"agility": units.agility, "length_unit": units.length, "v_max": (data or QuadDataConfig()).v_max,
+                        "a_max": (data or QuadDataConfig()).a_max},
                "limits": lim.as_dict(), "results": results, "targets": targets(results), "machine": machine_info()}
     if agile_courses or sweep:
         from finetune.agile import AGILE_SEED, fly_courses, speed_sweep, sweep_plot
@@ -174,6 +178,18 @@ def targets(results: dict) -> dict:
     return out
 
 
+def _problems_line(payload: dict) -> str:
+    """Where the held-out problems come from and which limits count as violations."""
+    d, lim = payload.get("data"), payload["limits"]
+    head = "" if d is None else (f"Problems drawn at agility {d['agility']:.3g} (planning units {d['length_unit']:g} m and "
+                                 f"{1 / d['agility']:.3g} s; end speeds <= {d['v_max']:.3g} m/s, accelerations <= "
+                                 f"{d['a_max']:.3g} m/s^2). ")
+    mg = lim["mass"] * lim["gravity"]
+    return head + (f"Limits: body rate <= {lim['omega_max']:.3g} rad/s, tilt <= {math.degrees(lim['tilt_max']):.3g} deg, "
+                   f"collective thrust in [{lim['thrust_min'] / mg:.2f}, {lim['thrust_max'] / mg:.2f}] m g, moments <= "
+                   + ", ".join(f"{1e3 * m:.3g}" for m in lim["moment_max"]) + " mN m.")
+
+
 def markdown(payload: dict) -> str:
     """The Markdown report of :func:`evaluate_checkpoints`'s payload."""
     from se3gym.results import markdown_table
@@ -186,7 +202,7 @@ def markdown(payload: dict) -> str:
              f"Held-out quadrotor problems: {payload['n_problems']} (seed {payload['held_out_seed']}), raw network "
              "plans. Alignment: angle between body z and the desired force m (a + g e3). Violation rate: share of "
              "problems over the limit somewhere (alignment: mean angle over 2 deg). Pose error |log(gT^-1 g_hat_T)|_W^2 and energy J_3 in planning units.",
-             "", markdown_table(["metric"] + names, [[k] + [res[n]["problems"][k] for n in names] for k in keys])]
+             "", _problems_line(payload), "", markdown_table(["metric"] + names, [[k] + [res[n]["problems"][k] for n in names] for k in keys])]
     if payload["waypoints"]:
         fk = ["rms_tracking_error_mean", "rms_tracking_error_max", "crash_rate", "saturation_share_mean"]
         lines += ["", f"Flights in quad_sim: {len(payload['waypoints'])} random courses with "

@@ -7,6 +7,9 @@ seeded by ``--seed``; float64. Methods (``--methods``):
 =========  ==========================================================================
 ours       the generator's plan (``gen.plan``, no refinement), one problem per call
 refine     the same with Gauss-Newton refinement of the terminal pose (``refine=True``)
+polish     the energy polish at the network's T, then the pose (``refine="energy"``)
+polish-free  the polish of ``J_3 + alpha_t T`` with T free (``refine="optimal"``)
+fast       that polish on a 10-step budget (``refine="fast"``)
 opt        the reference optimizer :func:`se3gym.solvers.optimize`, T fixed to ours
 opt-free   the same with T free (objective ``J_3 + alpha_t T``): the optimal duration
 bvp        BVP-Opt (:func:`se3gym.solvers.bvp_opt`), T fixed to ours
@@ -22,7 +25,8 @@ optimizer's pose equation and the refinement use the same ``--n-steps`` grid.
 Success: ``ours`` — a finite plan with ``T <= T_max``; ``refine`` — refinement converged
 (pose error <= its tolerance); solvers — their own ``SolveReport.success``.
 Solve time is wall clock per problem (the generator: one problem per call, batch 1).
-Writes ``methods.json``, ``methods.md``, ``methods_hist.png``, ``methods_trajectories.png``.
+Writes ``methods.json``, ``methods.md``, ``methods_hist.png``, ``methods_trajectories.png`` and
+``methods_orientation.png`` (the rotation part of the network's and the optimizer's plans).
 """
 from __future__ import annotations
 
@@ -38,6 +42,7 @@ from se3gym.bench.common import RESULTS_DIR, machine_info, markdown_table, write
 
 METHODS = {"ours": "Ours", "refine": "Ours + refinement", "polish": "Ours + energy refinement",
            "polish-free": "Ours + energy refinement (free T)",
+           "fast": "Ours + fast refinement (free T, 10 steps)",
            "opt": "Reference optimizer",
            "opt-free": "Reference optimizer (free T)", "bvp": "BVP-Opt", "pinn": "BVP-NN"}
 SOLVER_FUNCS = {"opt": "optimize", "opt-free": "optimize", "bvp": "bvp_opt", "pinn": "bvp_nn"}
@@ -46,7 +51,9 @@ COLUMNS = (("energy", "Energy"), ("el", "E.L. (RMS)"), ("bnd", "Vel/Acc"), ("pos
            ("T", "T [s]"), ("dyn", "Dyn. viol."), ("time_s", "Solve time [s]"))
 ALPHA_T = 50.0  # the reference optimizer's default time weight (objective J_3 + alpha_t T)
 #: the generator's rows and the ``refine`` argument of ``Generator.plan`` each runs with
-GENERATOR_ROWS = {"ours": False, "refine": True, "polish": "energy", "polish-free": "optimal"}
+GENERATOR_ROWS = {"ours": False, "refine": True, "polish": "energy", "polish-free": "optimal", "fast": "fast"}
+#: rows of the per-problem objective-ratio table (against the free-T optimizer)
+RATIO_ROWS = ("ours", "fast", "polish-free")
 
 
 def add_common_args(parser: argparse.ArgumentParser, n_default: int, n_help: str = "problems per metric family",
@@ -354,7 +361,7 @@ def settings(args: argparse.Namespace) -> dict:
 def duration_table(records: dict, families: list[str]) -> tuple[str, dict]:
     """Generator T against the optimal T (free-duration optimizer), per family."""
     rows, out = [], {}
-    extra = [m for m in ("polish", "polish-free") if all(m in records[f] for f in families)]
+    extra = [m for m in ("polish", "polish-free", "fast") if all(m in records[f] for f in families)]
     for fam in families + ["all"]:
         fams = families if fam == "all" else [fam]
         t_g = np.concatenate([records[f]["ours"]["T"] for f in fams])
@@ -374,6 +381,53 @@ def duration_table(records: dict, families: list[str]) -> tuple[str, dict]:
     for m in extra:
         head += [f"{METHODS[m]} / optimal", "ratio of means"]
     return markdown_table(head, rows), out
+
+
+def ratio_table(records: dict, families: list[str]) -> tuple[str, dict]:
+    """Per-problem ``(J_3 + alpha_t T) / optimum`` (the free-T optimizer's) of the generator rows
+    :data:`RATIO_ROWS`: median, 90th percentile, worst, problems above 2x and within 1.2x, per family."""
+    rows, out = [], {}
+    methods = [m for m in RATIO_ROWS if all(m in records[f] for f in families)]
+    for fam in families + ["all"]:
+        fams = families if fam == "all" else [fam]
+        o_o = np.concatenate([_objective(records[f]["opt-free"]) for f in fams])
+        out[fam] = {}
+        for m in methods:
+            r = np.concatenate([_objective(records[f][m]) for f in fams]) / o_o
+            r = r[np.isfinite(r)]
+            if not r.size:
+                continue
+            st = {"median": float(np.median(r)), "p90": float(np.percentile(r, 90)), "worst": float(r.max()),
+                  "above_2x": int((r > 2.0).sum()), "within_1_2x": float((r <= 1.2).mean()), "n": int(r.size)}
+            out[fam][m] = st
+            rows.append([fam, METHODS[m], _fmt(st["median"]), _fmt(st["p90"]), _fmt(st["worst"]),
+                         f"{st['above_2x']}/{st['n']}", f"{100 * st['within_1_2x']:.0f} %"])
+    head = ["Family", "Method", "median", "90th percentile", "worst", "above 2x", "within 1.2x"]
+    return markdown_table(head, rows), out
+
+
+def _orientation_paths(gen, families, k: int, seed: int, n: int, n_steps: int, max_iter: int) -> dict:
+    """``R(t) v`` (``v = (1, 1, 1) / sqrt(3)``) along the network's plans and the free-T optimizer's
+    for the first ``k`` benchmark problems of each family: family -> {"ours", "opt"} -> (k, N, 3)."""
+    import torch
+
+    from se3gym.solvers import optimize
+
+    v = torch.ones(3, dtype=torch.float64) / 3 ** 0.5
+    out = {}
+    for fam in families:
+        ps = benchmark_problems(fam, n, seed)[:k]
+        bd, W = ps.boundary(), ps.W
+        ours = gen.plan(bd, W, warn=False)
+        opt = []
+        for i in range(len(ps)):
+            poly, _ = optimize(bd[i], W[i], gen.s, None, gen.cfg.limits, degree=gen.cfg.degree, max_iter=max_iter,
+                               n_steps=n_steps)
+            opt.append(poly)
+        with torch.no_grad():
+            out[fam] = {"ours": (ours.poses(n_steps)[..., :3, :3] @ v).numpy(),
+                        "opt": np.stack([(p.poses(n_steps)[..., :3, :3] @ v).numpy() for p in opt])}
+    return out
 
 
 def _ratio_of_means(a: np.ndarray, b: np.ndarray) -> float:
@@ -484,6 +538,9 @@ def run(args: argparse.Namespace) -> int:
     if "ours" in methods and "opt-free" in methods:
         dmd, result["duration"] = duration_table(records, families)
         md += ["\n## Generator duration against the optimal one\n", dmd]
+        rmd, result["objective_ratio"] = ratio_table(records, families)
+        md += ["\n## Per-problem objective against the optimum\n",
+               f"`(J_3 + {ALPHA_T:g} T) / optimum` per problem, the optimum the free-T reference optimizer's.\n", rmd]
     md.append("\nSuccess: Ours — finite plan with T <= T_max; Ours + refinement — pose error <= the refinement "
               "tolerance; Ours + energy refinement — the same after the energy polish at the generator's T; solvers — their own convergence report. Energy J_3, E.L. = RMS |E_3|_W, Vel/Acc = "
               "dimensionless boundary-data error, Pose = |log(gT^-1 g_hat_T)|_W^2, Dyn. viol. = c_dyn.")
@@ -500,4 +557,8 @@ def run(args: argparse.Namespace) -> int:
         paths = _traj_paths(gen, families, args.traj_per_cell, args.seed, args.n_steps)
         plots.trajectory_grid(paths, families, PHASES, out / "methods_trajectories.png",
                               title="Ours: same end poses, metric family (rows) x phase (columns)")
+        orient = _orientation_paths(gen, families, 3, args.seed, args.n, args.n_steps, args.opt_max_iter)
+        plots.orientation_grid(orient, families, out / "methods_orientation.png",
+                               title="Orientation R(t) v on the unit sphere, v = (1,1,1)/sqrt(3): "
+                                     "ours (solid) vs the free-T optimizer (dashed), 3 problems per family")
     return 0

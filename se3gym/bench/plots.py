@@ -130,6 +130,42 @@ def trajectory_grid(paths: Mapping[tuple[str, str], np.ndarray], families: Seque
     return _save(fig, path)
 
 
+def orientation_grid(paths: Mapping[str, Mapping[str, np.ndarray]], families: Sequence[str], path: Path,
+                     title: str = "") -> Path:
+    """The rotation part of plans as curves ``R(t) v`` on the unit sphere, one 3D axis per family.
+
+    Args:
+        paths: family -> {"ours": (k, N, 3), "opt": (k, N, 3)} unit vectors; "ours" solid, "opt"
+            dashed, the same colour for the same problem.
+        families: panel order.
+        path: PNG to write.
+        title: figure title.
+
+    Returns:
+        ``path``.
+    """
+    fig = _figure(3.3 * len(families), 3.6)
+    u, w = np.meshgrid(np.linspace(0, 2 * np.pi, 25), np.linspace(0, np.pi, 13))
+    for c, fam in enumerate(families):
+        ax = fig.add_subplot(1, len(families), c + 1, projection="3d")
+        ax.plot_wireframe(np.cos(u) * np.sin(w), np.sin(u) * np.sin(w), np.cos(w), color="0.85", lw=0.4)
+        cell = paths.get(fam, {})
+        for style, key in (("-", "ours"), ("--", "opt")):
+            for i, p in enumerate(np.asarray(cell.get(key, np.zeros((0, 0, 3))), dtype=float)):
+                ax.plot(p[:, 0], p[:, 1], p[:, 2], style, lw=1.4, color=f"C{i % 10}",
+                        label=("ours" if key == "ours" else "optimizer") if i == 0 else None)
+                ax.scatter(*p[0], color="k", s=8)
+                ax.scatter(*p[-1], color="red", s=8)
+        ax.set_box_aspect((1, 1, 1))
+        ax.set_title(fam, fontsize=9)
+        ax.tick_params(labelsize=6)
+        if c == 0:
+            ax.legend(fontsize=7, loc="upper left")
+    if title:
+        fig.suptitle(title, fontsize=9)
+    return _save(fig, path)
+
+
 def speed_plot(batch_sizes: Sequence[int], latency_s: Mapping[str, Sequence[float]],
                reference_s: Mapping[str, float], path: Path, title: str = "") -> Path:
     """Latency per call and throughput against batch size (log-log).

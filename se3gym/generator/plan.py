@@ -11,7 +11,10 @@
    ``refine="energy"`` :func:`se3gym.generator.polish.polish_energy` first lowers the energy
    ``J_s`` at the network's duration with the pose held (``polish_iterations`` constrained
    Gauss-Newton steps), then the pose is refined as before; ``refine="optimal"`` also moves the
-   duration, minimising ``J_s + alpha_t T`` (the reference optimizer's objective); both keep the
+   duration, minimising ``J_s + alpha_t T`` (the reference optimizer's objective), and
+   ``refine="fast"`` is that polish on a budget of :data:`FAST_POLISH_ITERATIONS` steps per phase
+   (on the methods benchmark within 1.02x of the optimum in the median of every family, worst
+   1.74x, at a fifth of the converged polish's cost); all three keep the
    generator's dynamic limits (``cfg.limits``) through a penalty on their excess
    (:class:`se3gym.generator.polish.DynPenalty`, the optimizer's 100-point grid), in a second polish
    phase that starts from the unconstrained one's result;
@@ -44,6 +47,7 @@ from se3gym.trajectory import T_EPS, Boundary, TwistPolynomial, _kernels, pose_e
 from se3gym.trajectory.completion import _duration
 
 POLISH_ITERATIONS = 60  # most constrained Gauss-Newton steps of refine="energy" | "optimal"
+FAST_POLISH_ITERATIONS = 10  # the same for refine="fast" (the "optimal" polish on a fixed budget)
 POLISH_RTOL = 1e-4  # a problem's polish stops when a Gauss-Newton step gains less (relative merit)
 DEFAULT_ALPHA_T = 50.0  # time weight of refine="optimal" (the reference optimizer's default)
 
@@ -124,7 +128,8 @@ def plan(gen, boundary: Boundary, W: Tensor, refine: bool | str = False, return_
         W: (..., 6, 6) or (6, 6) SPD metric, same dtype.
         refine: ``False``; ``True`` or ``"pose"``: Gauss-Newton refinement of the terminal pose;
             ``"energy"``: the energy polish at fixed T, then the pose refinement; ``"optimal"``: the
-            polish of ``J_s + alpha_t T`` over the coefficients and T, then the pose refinement.
+            polish of ``J_s + alpha_t T`` over the coefficients and T, then the pose refinement;
+            ``"fast"``: ``"optimal"`` with :data:`FAST_POLISH_ITERATIONS` polish steps per phase.
         return_info: also return a :class:`PlanInfo`.
         tol: refinement target for ``|log(gT^-1 g_hat_T)|_W^2``.
         max_iter: refinement iteration limit.
@@ -133,7 +138,7 @@ def plan(gen, boundary: Boundary, W: Tensor, refine: bool | str = False, return_
         jacobian: refinement Jacobian, ``"linearized"`` (fast) or ``"autograd"`` (exact, slow).
         polish_iterations: constrained Gauss-Newton steps of ``refine="energy"|"optimal"``, in
             each of its two phases (without, then with the limit penalty; default
-            :data:`POLISH_ITERATIONS`).
+            :data:`POLISH_ITERATIONS`; :data:`FAST_POLISH_ITERATIONS` for ``"fast"``).
         alpha_t: time weight of ``refine="optimal"`` [energy units / s] (the reference optimizer's).
 
     Returns:
@@ -369,9 +374,9 @@ def _refine_mode(refine) -> str | None:
         return None
     if refine is True or refine == "pose":
         return "pose"
-    if refine in ("energy", "optimal"):
+    if refine in ("energy", "optimal", "fast"):
         return refine
-    raise ValueError(f"refine must be False, True, 'pose', 'energy' or 'optimal', got {refine!r}")
+    raise ValueError(f"refine must be False, True, 'pose', 'energy', 'optimal' or 'fast', got {refine!r}")
 
 
 def _propose(gen, boundary: Boundary, W: Tensor, refine, tol: float, max_iter: int, warn: bool,
@@ -381,7 +386,9 @@ def _propose(gen, boundary: Boundary, W: Tensor, refine, tol: float, max_iter: i
     integrated and ``info`` is None (what :func:`plan` without ``return_info`` needs)."""
     t0 = time.perf_counter()
     mode = _refine_mode(refine)
-    n_polish = POLISH_ITERATIONS if polish_iterations is None else polish_iterations
+    if polish_iterations is None:
+        polish_iterations = FAST_POLISH_ITERATIONS if mode == "fast" else POLISH_ITERATIONS
+    n_polish = polish_iterations
     if not isinstance(n_polish, int) or isinstance(n_polish, bool) or n_polish < 1:
         raise ValueError(f"polish_iterations must be an int >= 1, got {polish_iterations!r}")
     batch, summary = _check(boundary, W, gen.cfg.embed_delta)
@@ -404,10 +411,10 @@ def _propose(gen, boundary: Boundary, W: Tensor, refine, tol: float, max_iter: i
     errors = None
     if mode and B:
         res, T_new = _refine(gen, out, bd_f, W_f, tol, max_iter, jacobian,
-                             polish_iterations=n_polish if mode in ("energy", "optimal") else 0,
-                             free_T=mode == "optimal", alpha_t=alpha_t)
+                             polish_iterations=n_polish if mode in ("energy", "optimal", "fast") else 0,
+                             free_T=mode in ("optimal", "fast"), alpha_t=alpha_t)
         c = res.c.to(c.dtype)
-        if mode == "optimal":  # the polish moved T: the raw duration follows (T < T_max: invertible)
+        if mode in ("optimal", "fast"):  # the polish moved T: the raw duration follows (T < T_max: invertible)
             out["T"] = T_new.to(c.dtype)
             out["tau"] = inverse_softplus((out["T"] - T_EPS).clamp_min(1e-12)).to(c.dtype)
         errors = res.initial_error.to(c.dtype), res.pose_error.to(c.dtype), res.iterations, res.converged
@@ -425,7 +432,7 @@ def _propose(gen, boundary: Boundary, W: Tensor, refine, tol: float, max_iter: i
         raw_err, err, iters, converged = (x.reshape(batch) for x in errors)
         info = PlanInfo(raw_pose_error=raw_err, pose_error=err, iterations=iters, converged=converged, ood=ood,
                         flags=flags, T_at_max=T >= gen.cfg.limits.T_max, refined=mode is not None,
-                        polished=mode in ("energy", "optimal"),
+                        polished=mode in ("energy", "optimal", "fast"),
                         finite=torch.isfinite(c).all(-1).all(-1).reshape(batch) & torch.isfinite(T),
                         time_ms=1e3 * (time.perf_counter() - t0))
     fields = [getattr(bd_f, k).reshape(batch + getattr(bd_f, k).shape[1:]) for k in ("xi0", "xiT", "dxi0", "dxiT")]

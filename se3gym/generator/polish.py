@@ -47,8 +47,9 @@ MU_MIN, MU_MAX = 1e-12, 1e6  # range of the relative Levenberg-Marquardt damping
 DYN_WEIGHT = 10.0  # weight of the dynamic-limit excess c_dyn, relative to the start's objective
 DYN_POINTS = 100  # collocation points t_k = k T / M of the limits (the reference optimizer's grid)
 MU_CONVERGED = 1e-4  # a step with at most this damping is a Gauss-Newton step (convergence test)
-E_OK = 1e-2  # pose error |r|_W^2 an iterate may have and still be returned (the pose refinement after
-# the polish converges from the network's own errors, which reach ~0.3)
+E_OK = 1e-1  # pose error |r|_W^2 an iterate may have and still be returned (the pose refinement after
+# the polish converges from the network's own errors, which reach ~0.3; at 1e-2 a short polish of
+# some WB/WCB problems never came back that close and returned the network's plan, 109x the optimum)
 
 
 @dataclass

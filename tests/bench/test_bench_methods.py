@@ -16,7 +16,7 @@ from se3gym.generator.data import PHASES  # noqa: E402
 from se3gym.trajectory import T_MAX  # noqa: E402
 
 FAMS = ["W0", "WC"]
-METHODS = ["ours", "refine", "opt", "opt-free"]
+METHODS = ["ours", "refine", "fast", "opt", "opt-free"]
 N = 3
 
 
@@ -34,9 +34,9 @@ def result(tmp_path_factory):
 
 def test_files_and_tables_are_complete(result):
     out, res, md = result
-    for name in ("methods_hist.png", "methods_trajectories.png"):
+    for name in ("methods_hist.png", "methods_trajectories.png", "methods_orientation.png"):
         assert is_png(out / name), name
-    head, per_family, duration = tables(md)
+    head, per_family, duration, ratios = tables(md)
     cols = ["Family", "Method", "Success [%]"] + [c for _, c in methods.COLUMNS]
     assert head[0] == cols and per_family[0] == cols
     assert [r[:2] for r in head[1:]] == [["all", methods.METHODS[m]] for m in METHODS]
@@ -44,6 +44,21 @@ def test_files_and_tables_are_complete(result):
     assert [r[0] for r in duration[1:]] == FAMS + ["all"]
     for fam in FAMS + ["all"]:
         assert set(res["summary"][fam]) == set(METHODS)
+    assert ratios[0] == ["Family", "Method", "median", "90th percentile", "worst", "above 2x", "within 1.2x"]
+    assert [r[:2] for r in ratios[1:]] == [[f, methods.METHODS[m]] for f in FAMS + ["all"] for m in ("ours", "fast")]
+
+
+def test_the_ratio_table_is_the_per_problem_objective_ratio(result):
+    _, res, _ = result
+    for fam in FAMS:
+        s = res["samples"][fam]
+        opt = np.asarray(s["opt-free"]["energy"]) + 50.0 * np.asarray(s["opt-free"]["T"])
+        for m in ("ours", "fast"):
+            r = (np.asarray(s[m]["energy"]) + 50.0 * np.asarray(s[m]["T"])) / opt
+            got = res["objective_ratio"][fam][m]
+            assert got["median"] == pytest.approx(np.median(r), rel=1e-12)
+            assert got["worst"] == pytest.approx(r.max(), rel=1e-12)
+            assert got["above_2x"] == int((r > 2).sum()) and got["n"] == N
 
 
 def test_summary_is_the_mean_of_the_samples(result):
@@ -158,7 +173,7 @@ def test_merge_adds_rows_to_an_earlier_result(result, tmp_path):
             "--traj-per-cell", "1", "--out", str(out), "--merge", "--methods", "polish,polish-free"]
     assert main(base + ["--n", str(N)]) == 0
     new = json.loads((out / "methods.json").read_text())
-    assert list(new["methods"]) == ["ours", "refine", "polish", "polish-free", "opt", "opt-free"]
+    assert list(new["methods"]) == ["ours", "refine", "polish", "polish-free", "fast", "opt", "opt-free"]
     assert new["commands"][0] == res["command"] and len(new["commands"]) == 2
     for fam in FAMS:
         for m in METHODS:

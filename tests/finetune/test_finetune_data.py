@@ -89,3 +89,30 @@ def test_infeasible_ranges_raise():
         QuadDataConfig(phases=("XX",))
     with pytest.raises(ValueError, match="n must"):
         sample_quad_problems(0, params())
+
+
+def test_the_config_sets_the_filter_limits_and_the_agile_config_draws_at_its_envelope():
+    """The shipped agile configs: planning time unit 1/3.5 s, the gentle ranges scaled by the
+    agility, and the filter's rate and tilt bounds from [data] (with the gentle 3 rad/s and 30 deg
+    the agile ranges cannot be drawn; with the config's 12 rad/s and 60 deg they can, and the
+    starts tilt beyond 30 deg)."""
+    import dataclasses
+
+    from finetune.stage1 import load_stage1
+    from finetune.stage2 import load_stage2
+
+    s1 = load_stage1("assets/configs/finetune_stage1_agile.toml")
+    s2 = load_stage2("assets/configs/finetune_stage2_agile.toml")
+    cfg = s1.data
+    assert cfg == s2.data and cfg.units.agility == pytest.approx(3.5)
+    assert (cfg.omega_max, cfg.tilt_max_deg) == (s2.quad.omega_max, s2.quad.tilt_max_deg) == (12.0, 60.0)
+    gentle = QuadDataConfig()
+    assert cfg.v_max == pytest.approx(3.5 * gentle.v_max) and cfg.a_max == pytest.approx(3.5 ** 2 * gentle.a_max)
+    qp = sample_quad_problems(48, params(), cfg, seed=3)
+    tilt = torch.rad2deg(torch.acos(qp.R0[:, 2, 2].clamp(max=1.0)))
+    assert float(tilt.max()) <= 60.0 + 1e-9 and float(tilt.max()) > 30.0
+    with pytest.raises(ValueError, match="feasible"):
+        sample_quad_problems(48, params(), dataclasses.replace(cfg, omega_max=3.0, tilt_max_deg=30.0), seed=3,
+                             max_rounds=5)
+    with pytest.raises(ValueError, match="tilt_max_deg"):
+        QuadDataConfig(tilt_max_deg=0.0)

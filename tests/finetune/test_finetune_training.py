@@ -142,6 +142,14 @@ def test_cli_stage1_stage2_eval(init, tmp_path, capsys):
     md = (tmp_path / "res" / "finetune.md").read_text()
     assert "## Agile flights (agility 2" in md and "## Speed sweep" in md
     assert (tmp_path / "res" / "finetune_sweep.png").read_bytes()[:4] == b"\x89PNG"
+    assert "Problems drawn at agility 1 " in md and "tilt <= 30 deg" in md  # the gentle default
+    # held-out problems and violation limits from a stage-2 config: the agile ones
+    assert main(["finetune", "eval", "--pretrained", init, "--problems", "6", "--waypoints", "--agile-courses", "0",
+                 "--sweep", "none", "--config", "assets/configs/finetune_stage2_agile.toml",
+                 "--out-dir", str(tmp_path / "res3")]) == 0
+    agile = json.loads((tmp_path / "res3" / "finetune.json").read_text())
+    assert agile["data"]["agility"] == pytest.approx(3.5) and agile["limits"]["omega_max"] == 12.0
+    assert "Problems drawn at agility 3.5 " in (tmp_path / "res3" / "finetune.md").read_text()
     assert main(["finetune", "eval", "--pretrained", init, "--problems", "2", "--waypoints", "--sweep", "1,-2",
                  "--out-dir", str(tmp_path / "res2")]) == 2  # a bad agility is refused up front
     fl = payload["results"]["stage2"]["flight"]

@@ -80,7 +80,7 @@ def test_an_optimum_is_a_fixed_point(model):
 def test_bad_refine_arguments(model):
     ps = problems("W0", "RR", 2)
     with pytest.raises(ValueError, match="refine must be"):
-        model.plan(ps.boundary(), ps.W, refine="fast")
+        model.plan(ps.boundary(), ps.W, refine="quick")
     with pytest.raises(ValueError, match="polish_iterations"):
         model.plan(ps.boundary(), ps.W, refine="energy", polish_iterations=0)
 
@@ -205,6 +205,32 @@ def test_optimal_refinement_of_the_shipped_model_reaches_the_optimizer():
     ref, rep = optimize(bd[0], W[0], 3, None, gen.cfg.limits, degree=12, max_iter=1000)
     assert rep.success
     assert ours <= 1.2 * (rep.energy + 50.0 * float(ref.T))
+
+
+def test_the_budgeted_polish_comes_back_near_the_pose_constraint():
+    """refine="fast" (the free-T polish on FAST_POLISH_ITERATIONS steps) on the same problem: its
+    first steps leave the pose constraint by |r|_W^2 ~ 0.03-0.24 before coming back, and while an
+    iterate had to be within 1e-2 to count, ten steps returned the network's plan (109x the
+    optimum). Now the short polish lands within 1.2x of the converged one."""
+    from se3gym.bench.methods import benchmark_problems
+    from se3gym.generator import Generator
+    from se3gym.generator.plan import FAST_POLISH_ITERATIONS
+
+    gen = Generator.pretrained()
+    ps = benchmark_problems("WB", 30, 0)
+    bd, W = ps.boundary()[12:13], ps.W[12:13]
+
+    def objective(poly):
+        return float(poly.energy(W, 3)[0] + 50.0 * poly.T[0])
+
+    raw = gen.plan(bd, W, warn=False)
+    fast, info = gen.plan(bd, W, refine="fast", return_info=True, warn=False)
+    same = gen.plan(bd, W, refine="optimal", polish_iterations=FAST_POLISH_ITERATIONS, warn=False)
+    best = gen.plan(bd, W, refine="optimal", warn=False)
+    assert info.polished and bool(info.converged.all())
+    assert float(fast.T[0]) != float(raw.T[0])  # the duration is a variable
+    torch.testing.assert_close(fast.normalized, same.normalized, rtol=0, atol=0)
+    assert objective(fast) <= 1.2 * objective(best) and objective(fast) < 0.05 * objective(raw)
 
 
 def test_the_limit_penalty_is_the_violation_and_its_jacobian_is_exact():
