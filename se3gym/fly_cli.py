@@ -20,6 +20,8 @@ import numpy as np
 REACH_TOLERANCE = 0.05
 #: Most waypoints of a random course (each is one planned and flown segment).
 MAX_WAYPOINTS = 64
+DEFAULT_WAYPOINTS = 6  # the main job's random course: ~3-4 m
+DEFAULT_AGILITY = 3.5  # the default task's (SE3Waypoints-v0) and the agile fine-tuning's setting
 
 
 def add_course_args(p: argparse.ArgumentParser) -> None:
@@ -28,18 +30,21 @@ def add_course_args(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--course", type=Path, help="course file (.json or .toml, format in the README); "
                    "default: a random course")
-    p.add_argument("--waypoints", type=int_range(1, MAX_WAYPOINTS), default=4,
+    p.add_argument("--waypoints", type=int_range(1, MAX_WAYPOINTS), default=DEFAULT_WAYPOINTS,
                    help=f"waypoints of the random course, 1..{MAX_WAYPOINTS}")
     p.add_argument("--seed", type=int_range(0), default=0, help="seed of the random course and replanning")
-    p.add_argument("--checkpoint", default="stage2",
-                   help="generator checkpoint: 'stage2' (default: the quadrotor fine-tuned model, "
-                        "assets/generator_quad_stage2.pt), 'stage1', 'pretrained' (assets/generator.pt) or a path")
+    p.add_argument("--checkpoint", default="auto",
+                   help="generator checkpoint: 'auto' (default: 'agile' at --agility >= 2, else 'stage2'), 'agile' "
+                        "(fine-tuned at agility 3.5, assets/generator_quad_agile.pt), 'stage2' (fine-tuned in the "
+                        "gentle regime, assets/generator_quad_stage2.pt), 'stage1', 'pretrained' "
+                        "(assets/generator.pt) or a path")
     p.add_argument("--replan", type=float, nargs="?", const=0.3, default=None, metavar="FRACTION",
                    help="replan at this fraction of every segment towards a moved goal (default 0.3 if given)")
     p.add_argument("--no-refine", action="store_true", help="fly the raw network plans (no exact-pose refinement)")
-    p.add_argument("--agility", type=float, default=1.0,
+    p.add_argument("--agility", type=float, default=DEFAULT_AGILITY,
                    help="planning time unit 1/agility: speeds x agility (<= 0.5 m/s at 1), accelerations x "
-                        "agility^2 (<= 1 m/s^2), body rates x agility (<= 3 rad/s), durations / agility")
+                        "agility^2 (<= 1 m/s^2), body rates x agility (<= 3 rad/s), durations / agility; the "
+                        "default 3.5 reaches 1.75 m/s, 12 m/s^2, 10.5 rad/s (1: the gentle regime)")
 
 
 def build_parser(p: argparse.ArgumentParser) -> None:
@@ -57,13 +62,22 @@ def build_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="replace an existing file under assets/ or docs/results/")
 
 
+AGILE_FROM = 2.0  # --checkpoint auto flies the agile fine-tuned model from this agility on
+
+
+def checkpoint_name(name: str, agility: float) -> str:
+    """``--checkpoint``'s model: ``auto`` is ``agile`` at ``agility >= AGILE_FROM``, else ``stage2``
+    (each fine-tuned for its regime: the network does not see the agility)."""
+    return ("agile" if agility >= AGILE_FROM else "stage2") if name == "auto" else name
+
+
 def load_generator(name: str):
     """The generator for ``--checkpoint``: a shipped name or a checkpoint path."""
+    from se3gym.envs.segment import CHECKPOINTS
     from se3gym.generator import Generator
     from se3gym.paths import ASSETS
 
-    shipped = {"pretrained": "generator.pt", "stage1": "generator_quad_stage1.pt", "stage2": "generator_quad_stage2.pt"}
-    path = ASSETS / shipped[name] if name in shipped else Path(name)
+    path = ASSETS / CHECKPOINTS[name] if name in CHECKPOINTS else Path(name)
     if not path.is_file():
         raise FileNotFoundError(f"generator checkpoint not found: {path}")
     return Generator.load(path)
@@ -92,6 +106,7 @@ def plan_from_args(args: argparse.Namespace):
     if args.replan is not None and not 0.0 < args.replan < 1.0:
         raise ValueError(f"--replan must be a fraction in (0, 1), got {args.replan}")
     course = load_course(args.course) if args.course else random_course(args.waypoints, seed=args.seed)
+    args.checkpoint = checkpoint_name(args.checkpoint, args.agility)  # what the JSON and the report name
     gen = load_generator(args.checkpoint)
     gen.eval()
     quad = quad_sim.Quadrotor.crazyflie()

@@ -54,8 +54,9 @@ def test_fly_on_shipped_defaults(tmp_path):
     for key in ("waypoints_reached", "rms_tracking_error", "max_tracking_error", "total_time",
                 "plan_ms_per_segment", "crashed"):
         assert key in res
-    assert res["waypoints_reached"] == res["waypoints"] == 4
-    assert not res["crashed"]
+    assert res["waypoints_reached"] == res["waypoints"] == 6
+    assert not res["crashed"] and res["agility"] == 3.5 and res["checkpoint"] == "agile"  # the agile setting, its model
+    assert res["max_speed"] > 0.5  # m/s: a few metres at quadrotor speed, not a crawl
     assert 0 < res["rms_tracking_error"] <= res["max_tracking_error"] < 0.05
     assert res["total_time"] > 0 and res["plan_ms_per_segment"] > 0
     assert res["refine_not_converged"] == 0  # every refined plan reached its pose tolerance
@@ -66,7 +67,7 @@ def test_fly_on_shipped_defaults(tmp_path):
 
 def test_fly_with_replanning_wind_and_png(tmp_path, untrained_checkpoint):
     out = _run("fly", "--json", "--checkpoint", str(untrained_checkpoint), "--replan", "--wind", "0.01", "0", "0",
-               "--waypoints", "3", "--seed", "5", "--rrd", str(tmp_path / "r.rrd"), "--png", str(tmp_path / "f.png"),
+               "--agility", "1", "--waypoints", "3", "--seed", "5", "--rrd", str(tmp_path / "r.rrd"), "--png", str(tmp_path / "f.png"),
                cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     res = json.loads(out.stdout.strip().splitlines()[-1])

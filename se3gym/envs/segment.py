@@ -25,7 +25,8 @@ from se3gym.trajectory import Boundary
 __all__ = ["CHECKPOINTS", "Proposal", "feasibility", "propose", "resolve_generator"]
 
 #: Shipped generator checkpoints by name, under ``assets/``.
-CHECKPOINTS = {"pretrained": "generator.pt", "stage1": "generator_quad_stage1.pt", "stage2": "generator_quad_stage2.pt"}
+CHECKPOINTS = {"pretrained": "generator.pt", "stage1": "generator_quad_stage1.pt", "stage2": "generator_quad_stage2.pt",
+               "agile": "generator_quad_agile.pt"}
 
 
 def resolve_generator(spec):

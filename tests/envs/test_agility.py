@@ -14,7 +14,7 @@ def _fly(capsys, *extra):
 
 
 def test_agile_flight_reaches_its_waypoints_faster(capsys):
-    slow, fast = _fly(capsys), _fly(capsys, "--agility", "2.5")
+    slow, fast = _fly(capsys, "--agility", "1"), _fly(capsys, "--agility", "2.5")
     assert slow["waypoints_reached"] == fast["waypoints_reached"] == 3 and not fast["crashed"]
     assert fast["total_time"] == pytest.approx(slow["total_time"] / 2.5, rel=0.05)  # durations / agility
     assert fast["mean_speed"] == pytest.approx(2.5 * slow["mean_speed"], rel=0.1)  # speeds x agility
@@ -40,7 +40,7 @@ def test_env_agility_scales_the_segments():
 def test_planned_vs_flown_attitude_and_the_planned_frame_in_the_replay(tmp_path, capsys):
     from rerun.chunk import RrdReader
 
-    res = _fly(capsys)
+    res = _fly(capsys, "--agility", "1")
     assert 0 < res["attitude_error_deg"] <= res["attitude_error_max_deg"] < 5.0
     assert main(["fly", "--waypoints", "1", "--rrd", str(tmp_path / "f.rrd")]) == 0
     ents = {c.entity_path for c in RrdReader(str(tmp_path / "f.rrd")).stream().to_chunks()}
