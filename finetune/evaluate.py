@@ -98,7 +98,8 @@ def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, wa
 
     quad = quad_sim.Quadrotor.crazyflie()
     lim = limits or QuadLimits.from_params(quad.params)
-    units = (data or QuadDataConfig()).units
+    data = data or QuadDataConfig()
+    units = data.units
     models = {name: Generator.load(p).double() for name, p in paths.items()}
     glim = next(iter(models.values())).cfg.limits
     problems = sample_quad_problems(n_problems, quad.params, data, seed=HELD_OUT_SEED, dtype=torch.float64,
@@ -115,8 +116,8 @@ def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, wa
             + (f", rms {1e3 * res['flight']['rms_tracking_error_mean']:.1f} mm, crash rate "
                f"{res['flight']['crash_rate']:.2f}" if waypoints else ""))
     payload = {"n_problems": n_problems, "held_out_seed": HELD_OUT_SEED, "waypoints": list(waypoints),
-               "data": {"agility": units.agility, "length_unit": units.length, "v_max": (data or QuadDataConfig()).v_max,
-                        "a_max": (data or QuadDataConfig()).a_max},
+               "data": {"agility": units.agility, "length_unit": units.length, "v_max": data.v_max,
+                        "a_max": data.a_max},
                "limits": lim.as_dict(), "results": results, "targets": targets(results), "machine": machine_info()}
     if agile_courses or sweep:
         from finetune.agile import AGILE_SEED, fly_courses, speed_sweep, sweep_plot

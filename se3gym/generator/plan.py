@@ -388,6 +388,8 @@ def _propose(gen, boundary: Boundary, W: Tensor, refine, tol: float, max_iter: i
     mode = _refine_mode(refine)
     if polish_iterations is None:
         polish_iterations = FAST_POLISH_ITERATIONS if mode == "fast" else POLISH_ITERATIONS
+    if mode == "fast":  # the "optimal" polish on its budget: from here on the same mode
+        mode = "optimal"
     n_polish = polish_iterations
     if not isinstance(n_polish, int) or isinstance(n_polish, bool) or n_polish < 1:
         raise ValueError(f"polish_iterations must be an int >= 1, got {polish_iterations!r}")
@@ -411,10 +413,10 @@ def _propose(gen, boundary: Boundary, W: Tensor, refine, tol: float, max_iter: i
     errors = None
     if mode and B:
         res, T_new = _refine(gen, out, bd_f, W_f, tol, max_iter, jacobian,
-                             polish_iterations=n_polish if mode in ("energy", "optimal", "fast") else 0,
-                             free_T=mode in ("optimal", "fast"), alpha_t=alpha_t)
+                             polish_iterations=n_polish if mode in ("energy", "optimal") else 0,
+                             free_T=mode == "optimal", alpha_t=alpha_t)
         c = res.c.to(c.dtype)
-        if mode in ("optimal", "fast"):  # the polish moved T: the raw duration follows (T < T_max: invertible)
+        if mode == "optimal":  # the polish moved T: the raw duration follows (T < T_max: invertible)
             out["T"] = T_new.to(c.dtype)
             out["tau"] = inverse_softplus((out["T"] - T_EPS).clamp_min(1e-12)).to(c.dtype)
         errors = res.initial_error.to(c.dtype), res.pose_error.to(c.dtype), res.iterations, res.converged
@@ -432,7 +434,7 @@ def _propose(gen, boundary: Boundary, W: Tensor, refine, tol: float, max_iter: i
         raw_err, err, iters, converged = (x.reshape(batch) for x in errors)
         info = PlanInfo(raw_pose_error=raw_err, pose_error=err, iterations=iters, converged=converged, ood=ood,
                         flags=flags, T_at_max=T >= gen.cfg.limits.T_max, refined=mode is not None,
-                        polished=mode in ("energy", "optimal", "fast"),
+                        polished=mode in ("energy", "optimal"),
                         finite=torch.isfinite(c).all(-1).all(-1).reshape(batch) & torch.isfinite(T),
                         time_ms=1e3 * (time.perf_counter() - t0))
     fields = [getattr(bd_f, k).reshape(batch + getattr(bd_f, k).shape[1:]) for k in ("xi0", "xiT", "dxi0", "dxiT")]
