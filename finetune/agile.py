@@ -27,33 +27,39 @@ SWEEP_KEYS = ("crash_rate", "rms_tracking_error_mean", "max_tracking_error_max",
 
 
 def fly_courses(gen, agility: float, n_courses: int = 50, *, physics: str = "ideal", seed: int = AGILE_SEED,
-                quad=None, threads: int | None = None) -> dict:
+                quad=None, threads: int | None = None, regime="agile", smooth: bool | None = None) -> dict:
     """Plan and fly ``n_courses`` held-out courses at ``agility`` (module docstring); returns the
-    aggregate figures (:data:`SWEEP_KEYS`) and ``courses`` (one dict per course)."""
+    aggregate figures (:data:`SWEEP_KEYS`) and ``courses`` (one dict per course).
+
+    ``regime`` (``se3gym.envs.units.REGIMES``) gives the planning length unit, the courses' legs and
+    the pass-through speed (scaled to ``agility``); ``"agile"``: 0.25 m, legs 0.35-0.6 m, 0.15 m/s x
+    agility); ``smooth`` flies each plan's poly4d fit (``CoursePlan.reference(smooth=True)``; None: the
+    regime's choice)."""
     import torch
 
     import quad_sim
     from quad_sim.batch import BatchSimulator
     from quad_sim.flatness import flat_to_state
-    from se3gym.envs.course import random_course
     from se3gym.envs.segment import _angle_between
     from se3gym.envs.synthesis import plan_course
-    from se3gym.envs.units import PlanningUnits
+    from se3gym.envs.units import regime as get_regime
 
     if not isinstance(n_courses, int) or n_courses < 1:
         raise ValueError(f"n_courses must be an int >= 1, got {n_courses!r}")
     quad = quad_sim.Quadrotor.crazyflie() if quad is None else quad
-    units = PlanningUnits.agile(agility)
+    reg = regime if not isinstance(regime, str) else get_regime(regime)
+    units, pass_speed = reg.units(agility), reg.pass_speed_at(agility)
+    smooth = reg.smooth if smooth is None else bool(smooth)
     W = units.metric(quad.params.mass, quad.params.inertia)
     gen.eval()
     plans, refs, poses, infeasible = [], [], [], []
     with torch.no_grad():
         for i in range(n_courses):
-            course = random_course(2 + i % 5, seed=seed + i)
+            course = reg.course(2 + i % 5, seed=seed + i)
             plan = plan_course(course, lambda bd, W_: gen.plan(bd, W_, refine=True, warn=False), W, units,
-                               pass_speed=0.15 * agility)
+                               pass_speed=pass_speed)
             try:
-                ref = plan.reference(dt=0.01)
+                ref = plan.reference(dt=0.01, smooth=smooth)
             except ValueError:  # a plan the quadrotor cannot follow (heading undefined): a crash
                 ref = None
             plans.append(plan)
@@ -95,7 +101,7 @@ def fly_courses(gen, agility: float, n_courses: int = 50, *, physics: str = "ide
     col = lambda k: np.array([r[k] for r in out], dtype=float)  # noqa: E731
     ok = ~col("crashed").astype(bool)
     flown = lambda k, f: float(f(col(k)[ok])) if ok.any() else math.nan  # noqa: E731
-    return {"agility": float(agility), "physics": physics, "courses": n_courses,
+    return {"agility": float(agility), "regime": reg.name, "smooth": smooth, "physics": physics, "courses": n_courses,
             "crash_rate": float(np.mean(~ok)),
             "rms_tracking_error_mean": flown("rms_tracking_error", np.mean),
             "max_tracking_error_max": flown("max_tracking_error", np.max),
@@ -107,13 +113,15 @@ def fly_courses(gen, agility: float, n_courses: int = 50, *, physics: str = "ide
             "infeasible_plans": int(sum(infeasible)), "courses_detail": out}
 
 
-def speed_sweep(models: dict, agilities, n_courses: int = 50, *, physics: str = "ideal", log=print) -> dict:
-    """:func:`fly_courses` for every model (name -> Generator) at every agility; {name: [results]}."""
+def speed_sweep(models: dict, agilities, n_courses: int = 50, *, physics: str = "ideal", log=print,
+                regime: str = "agile") -> dict:
+    """:func:`fly_courses` for every model (name -> Generator) at every agility (on ``regime``'s
+    courses); {name: [results]}."""
     out = {}
     for name, gen in models.items():
         out[name] = []
         for a in agilities:
-            r = fly_courses(gen, float(a), n_courses, physics=physics)
+            r = fly_courses(gen, float(a), n_courses, physics=physics, regime=regime)
             r.pop("courses_detail")
             out[name].append(r)
             log(f"{name} agility {a:g}: crash rate {r['crash_rate']:.2f}, rms {1e3 * r['rms_tracking_error_mean']:.1f} mm, "

@@ -41,19 +41,28 @@ def build_parser(p: argparse.ArgumentParser) -> None:
         s.add_argument("--force", action="store_true", help="let --export replace a shipped checkpoint in assets/")
     e = sub.add_parser("eval", help="pretrained vs stage 1 vs stage 2 on held-out problems and flights",
                        formatter_class=HelpFormatter)
+    e.add_argument("--regime", choices=tuple(EVAL_REGIMES), default="agile",
+                   help="which chain is evaluated and how its courses are flown (se3gym.envs.units.REGIMES): "
+                        "'agile' (default): the gentle stages, the agile flights at --agility on 0.25 m-unit courses, "
+                        "results as finetune.{md,json}; 'sprint': the sprint stages (stage 1 "
+                        "assets/generator_quad_sprint_stage1.pt, stage 2 assets/generator_quad_sprint.pt), the "
+                        "sprint config's problems and limits, courses with 1-1.5 m legs on the 0.5 m unit, results "
+                        "as finetune_sprint.{md,json}")
     e.add_argument("--pretrained", default=str(ASSETS / "generator.pt"))
-    e.add_argument("--stage1", default=str(ASSETS / "generator_quad_stage1.pt"))
-    e.add_argument("--stage2", default=str(ASSETS / "generator_quad_stage2.pt"))
+    e.add_argument("--stage1", default=None, help="stage-1 checkpoint (default: the regime's)")
+    e.add_argument("--stage2", default=None, help="stage-2 checkpoint (default: the regime's)")
+    e.add_argument("--extra", action="append", default=[], metavar="NAME=PATH",
+                   help="one more checkpoint to evaluate beside them (repeatable), e.g. agile=assets/generator_quad_agile.pt")
     e.add_argument("--problems", type=int_range(1), default=256, help="held-out problems")
     e.add_argument("--config", default=None,
                    help="stage-2 config whose [data] draws the held-out problems and whose [quad] limits "
                         "count the violations (e.g. assets/configs/finetune_stage2_agile.toml; default: the "
-                        "gentle ranges and limits)")
+                        "regime's: the gentle ranges and limits for 'agile', finetune_stage2_sprint.toml for 'sprint')")
     e.add_argument("--waypoints", type=int, nargs="*", default=[2, 3, 4, 5, 6],
                    help="one course per entry, with that many waypoints (default 2 3 4 5 6; none: no flights)")
     e.add_argument("--agile-courses", type=int_range(0), default=50,
                    help="held-out courses of 2-6 waypoints flown at --agility (0: none)")
-    e.add_argument("--agility", type=float, default=3.5, help="agility of the agile flights")
+    e.add_argument("--agility", type=float, default=3.5, help="agility of the agile (or sprint) flights")
     e.add_argument("--sweep", default="1,2,3,3.5,4,5,6",
                    help="agility settings of the speed sweep, comma-separated ('none': no sweep)")
     e.add_argument("--sweep-courses", type=int_range(1), default=50, help="courses per model and sweep point")
@@ -62,6 +71,14 @@ def build_parser(p: argparse.ArgumentParser) -> None:
     e.add_argument("--out-dir", default="runs/finetune_eval", help="where finetune.{md,json} and finetune_sweep.png go")
     e.add_argument("--json", action="store_true", help="print the payload as a last line of JSON")
     e.add_argument("--force", action="store_true", help="replace finetune.{md,json} in docs/results/")
+
+
+#: ``finetune eval --regime``: (stage 1, stage 2, config or None, results stem) by regime.
+EVAL_REGIMES = {
+    "agile": ("generator_quad_stage1.pt", "generator_quad_stage2.pt", None, "finetune"),
+    "sprint": ("generator_quad_sprint_stage1.pt", "generator_quad_sprint.pt", "finetune_stage2_sprint.toml",
+               "finetune_sprint"),
+}
 
 
 def _overrides(args: argparse.Namespace) -> dict:
@@ -83,15 +100,29 @@ def run(args: argparse.Namespace) -> int:
         from finetune.evaluate import evaluate_checkpoints
         from se3gym.outputs import check_dir
 
+        s1, s2, config, stem = EVAL_REGIMES[args.regime]
+        args.stage1 = args.stage1 or str(ASSETS / s1)
+        args.stage2 = args.stage2 or str(ASSETS / s2)
+        if args.config is None and config is not None:
+            args.config = str(ASSETS / "configs" / config)
         sweep = [] if args.sweep.strip().lower() == "none" else [float(a) for a in args.sweep.split(",") if a.strip()]
         if any(not (math.isfinite(a) and a > 0) for a in sweep + [args.agility]):
             raise ValueError(f"agility settings must be finite numbers > 0, got --agility {args.agility}, --sweep {args.sweep}")
-        check_dir(args.out_dir, stems=["finetune"], force=args.force)
+        extra = {}
+        for item in args.extra:
+            name, sep, path = item.partition("=")
+            if not sep or not name or not path or name in ("pretrained", "stage1", "stage2"):
+                raise ValueError(f"--extra must be NAME=PATH with a new name, got {item!r}")
+            if not Path(path).is_file():
+                raise FileNotFoundError(f"--extra {name}: checkpoint not found: {path}")
+            extra[name] = path
+        check_dir(args.out_dir, stems=[stem], force=args.force)
         if sweep:
             from se3gym.outputs import check_file
 
-            check_file(Path(args.out_dir) / "finetune_sweep.png", force=args.force, what="speed sweep plot")
+            check_file(Path(args.out_dir) / f"{stem}_sweep.png", force=args.force, what="speed sweep plot")
         paths = {k: getattr(args, k) for k in ("pretrained", "stage1", "stage2") if Path(getattr(args, k)).is_file()}
+        paths.update(extra)
         if not paths:
             raise FileNotFoundError(f"none of the checkpoints exists: {args.pretrained}, {args.stage1}, {args.stage2}")
         data = limits = None
@@ -103,7 +134,8 @@ def run(args: argparse.Namespace) -> int:
             data, limits = cfg.data, cfg.quad.limits(quad_sim.Quadrotor.crazyflie().params)
         payload = evaluate_checkpoints(paths, n_problems=args.problems, waypoints=tuple(args.waypoints),
                                        data=data, limits=limits, out_dir=args.out_dir, agile_courses=args.agile_courses, agility=args.agility,
-                                       sweep=sweep, sweep_courses=args.sweep_courses, physics=args.physics)
+                                       sweep=sweep, sweep_courses=args.sweep_courses, physics=args.physics,
+                                       regime=args.regime, stem=stem)
         if args.json:
             print(json.dumps({k: payload[k] for k in ("results", "targets")}, default=float))
         return 0

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from finetune.data import QuadDataConfig, sample_quad_problems
-from finetune.penalties import QUAD_TERMS, QuadLimits
+from finetune.penalties import QuadLimits
 from finetune.stage2 import stage2_terms
 from se3gym.envs.units import PlanningUnits
 from se3gym.generator.model import Generator
@@ -36,6 +36,10 @@ from se3gym.trajectory import pose_error
 HELD_OUT_SEED = 777_000_001
 #: Course seeds of the flights (``random_course(K, seed=COURSE_SEED + K)``).
 COURSE_SEED = 90_000
+
+
+#: The quadrotor terms that are bounds (their violation rates are reported).
+LIMIT_TERMS = ("rate", "tilt", "thrust", "moment", "rotor")
 
 
 @torch.no_grad()
@@ -48,8 +52,10 @@ def problem_metrics(gen: Generator, problems, limits: QuadLimits, units: Plannin
     terms = stage2_terms(plan, problems, limits, units, points)
     out = {"align_deg_mean": float(terms["align_deg"].mean()), "align_deg_max": float(terms["align_deg"].max()),
            "violation_rate_align": float((terms["align_deg"] > align_tol_deg).double().mean())}
-    for k in QUAD_TERMS[1:]:
+    for k in LIMIT_TERMS:
         out[f"violation_rate_{k}"] = float((terms[k] > 0).double().mean())
+    # the end-rate term is a target, not a bound: the RMS step [rad/s] at the segments' ends
+    out["end_rate_mismatch_rms"] = float((terms["end_rate"].mean() ** 0.5) * limits.omega_max)
     out["pose_error_mean"] = float(pose_error(plan.end_pose(gen.cfg.n_steps), bd.relative(), W).mean())
     out["energy_mean"] = float(plan.energy(W, gen.s).mean())
     out["T_mean"] = float(plan.T.mean())
@@ -87,12 +93,14 @@ def flight_metrics(gen: Generator, waypoints: list[int], quad=None, units: Plann
 def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, waypoints=(2, 3, 4, 5, 6),
                          data: QuadDataConfig | None = None, out_dir: str | Path | None = None,
                          limits: QuadLimits | None = None, log=print, *, agile_courses: int = 0,
-                         agility: float = 3.5, sweep=(), sweep_courses: int = 50, physics: str = "ideal") -> dict:
-    """Evaluate each checkpoint of ``paths`` (name -> file); write ``finetune.{md,json}`` (and with
-    a ``sweep``, ``finetune_sweep.png``) under ``out_dir`` (None: do not write). Returns the payload.
+                         agility: float = 3.5, sweep=(), sweep_courses: int = 50, physics: str = "ideal",
+                         regime: str = "agile", stem: str = "finetune") -> dict:
+    """Evaluate each checkpoint of ``paths`` (name -> file); write ``STEM.{md,json}`` (and with
+    a ``sweep``, ``STEM_sweep.png``) under ``out_dir`` (None: do not write). Returns the payload.
 
     ``agile_courses`` held-out courses flown at ``agility`` and the speed ``sweep`` over agility
-    settings (``sweep_courses`` courses each) are :mod:`finetune.agile`'s, under ``physics``."""
+    settings (``sweep_courses`` courses each) are :mod:`finetune.agile`'s, under ``physics``, on the
+    courses and planning units of ``regime`` (``se3gym.envs.units.REGIMES``)."""
     import quad_sim
     from se3gym.results import machine_info
 
@@ -115,36 +123,38 @@ def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, wa
         log(f"{name}: align {res['problems']['align_deg_mean']:.3g} deg"
             + (f", rms {1e3 * res['flight']['rms_tracking_error_mean']:.1f} mm, crash rate "
                f"{res['flight']['crash_rate']:.2f}" if waypoints else ""))
-    payload = {"n_problems": n_problems, "held_out_seed": HELD_OUT_SEED, "waypoints": list(waypoints),
+    payload = {"stem": stem, "regime": regime, "n_problems": n_problems, "held_out_seed": HELD_OUT_SEED,
+               "waypoints": list(waypoints),
                "data": {"agility": units.agility, "length_unit": units.length, "v_max": data.v_max,
                         "a_max": data.a_max},
                "limits": lim.as_dict(), "results": results, "targets": targets(results), "machine": machine_info()}
     if agile_courses or sweep:
         from finetune.agile import AGILE_SEED, fly_courses, speed_sweep, sweep_plot
 
-        payload["agile"] = {"agility": agility, "physics": physics, "courses": agile_courses, "seed": AGILE_SEED,
-                            "results": {}}
+        payload["agile"] = {"agility": agility, "regime": regime, "physics": physics, "courses": agile_courses,
+                            "seed": AGILE_SEED, "results": {}}
         for name, gen in models.items():
             if agile_courses:
-                r = fly_courses(gen, agility, agile_courses, physics=physics)
+                r = fly_courses(gen, agility, agile_courses, physics=physics, regime=regime)
                 payload["agile"]["results"][name] = r
                 log(f"{name} at agility {agility:g}: crash rate {r['crash_rate']:.2f}, rms "
                     f"{1e3 * r['rms_tracking_error_mean']:.1f} mm, attitude error {r['attitude_error_deg_mean']:.2f} deg")
         if agile_courses and "stage2" in models and physics == "ideal":  # the targets' model in the lab world too
-            r = fly_courses(models["stage2"], agility, agile_courses, physics="realistic")
+            r = fly_courses(models["stage2"], agility, agile_courses, physics="realistic", regime=regime)
             payload["agile"]["results"]["stage2 (realistic)"] = r
             log(f"stage2 at agility {agility:g}, realistic physics: crash rate {r['crash_rate']:.2f}, rms "
                 f"{1e3 * r['rms_tracking_error_mean']:.1f} mm")
         payload["agile"]["targets"] = agile_targets(payload["agile"]["results"])
         if sweep:
             payload["sweep"] = {"agility": list(sweep), "courses": sweep_courses, "physics": physics,
-                                "results": speed_sweep(models, sweep, sweep_courses, physics=physics, log=log)}
+                                "results": speed_sweep(models, sweep, sweep_courses, physics=physics, log=log,
+                                                       regime=regime)}
     if out_dir is not None:
         from se3gym.results import write_results
 
         if "sweep" in payload:
-            payload["sweep"]["png"] = sweep_plot(payload["sweep"]["results"], Path(out_dir) / "finetune_sweep.png")
-        write_results(Path(out_dir), "finetune", payload, markdown(payload))
+            payload["sweep"]["png"] = sweep_plot(payload["sweep"]["results"], Path(out_dir) / f"{stem}_sweep.png")
+        write_results(Path(out_dir), stem, payload, markdown(payload))
     return payload
 
 
@@ -188,7 +198,9 @@ def _problems_line(payload: dict) -> str:
     mg = lim["mass"] * lim["gravity"]
     return head + (f"Limits: body rate <= {lim['omega_max']:.3g} rad/s, tilt <= {math.degrees(lim['tilt_max']):.3g} deg, "
                    f"collective thrust in [{lim['thrust_min'] / mg:.2f}, {lim['thrust_max'] / mg:.2f}] m g, moments <= "
-                   + ", ".join(f"{1e3 * m:.3g}" for m in lim["moment_max"]) + " mN m.")
+                   + ", ".join(f"{1e3 * m:.3g}" for m in lim["moment_max"]) + " mN m"
+                   + (f", each rotor's thrust in [{1e3 * lim['rotor_min']:.3g}, {1e3 * lim['rotor_max']:.3g}] mN."
+                      if lim.get("mixer_inv") is not None else "."))
 
 
 def markdown(payload: dict) -> str:
@@ -197,11 +209,15 @@ def markdown(payload: dict) -> str:
 
     res = payload["results"]
     names = list(res)
-    keys = ["align_deg_mean", "align_deg_max", "violation_rate_align"] + [f"violation_rate_{k}" for k in QUAD_TERMS[1:]] \
-        + ["pose_error_mean", "energy_mean", "T_mean"]
-    lines = ["# Quadrotor fine-tuning: pretrained vs stage 1 vs stage 2", "",
+    keys = ["align_deg_mean", "align_deg_max", "violation_rate_align", "end_rate_mismatch_rms"] \
+        + [f"violation_rate_{k}" for k in LIMIT_TERMS] + ["pose_error_mean", "energy_mean", "T_mean"]
+    regime, stem = payload.get("regime", "agile"), payload.get("stem", "finetune")
+    title = "pretrained vs stage 1 vs stage 2" + ("" if regime == "agile" else f" ({regime} chain)")
+    lines = [f"# Quadrotor fine-tuning: {title}", "",
+             "Models: " + ", ".join(f"{n} `{Path(r['checkpoint']).name}`" for n, r in res.items()) + ".", "",
              f"Held-out quadrotor problems: {payload['n_problems']} (seed {payload['held_out_seed']}), raw network "
-             "plans. Alignment: angle between body z and the desired force m (a + g e3). Violation rate: share of "
+             "plans. Alignment: angle between body z and the desired force m (a + g e3); end rate mismatch: RMS at the "
+             "segments' ends of the plan's body rates (x, y) minus those its translation's jerk asks for [rad/s]. Violation rate: share of "
              "problems over the limit somewhere (alignment: mean angle over 2 deg). Pose error |log(gT^-1 g_hat_T)|_W^2 and energy J_3 in planning units.",
              "", _problems_line(payload), "", markdown_table(["metric"] + names, [[k] + [res[n]["problems"][k] for n in names] for k in keys])]
     if payload["waypoints"]:
@@ -216,10 +232,16 @@ def markdown(payload: dict) -> str:
         from finetune.agile import SWEEP_KEYS
 
         an = list(ag["results"])
-        lines += ["", f"## Agile flights (agility {ag['agility']:g}, `{ag['physics']}` physics; the last column "
-                  "`realistic` where named so)", "",
-                  f"{ag['courses']} held-out random courses of 2-6 waypoints (seeds {ag['seed']}..), planned as "
-                  "`se3gym fly --agility` plans them (refined) and flown together in a `BatchSimulator`. "
+        from se3gym.envs.units import regime as get_regime
+
+        reg = get_regime(ag.get("regime", "agile"))
+        lines += ["", f"## {reg.name.capitalize()} flights (agility {ag['agility']:g}, `{ag['physics']}` physics; the "
+                  "last column `realistic` where named so)", "",
+                  f"{ag['courses']} held-out random courses of 2-6 waypoints (seeds {ag['seed']}..; legs "
+                  f"{reg.leg[0]:g}-{reg.leg[1]:g} m, planning length unit {reg.length_unit:g} m, "
+                  f"{reg.pass_speed_at(ag['agility']):.3g} m/s through the waypoints), planned as "
+                  f"`se3gym fly --regime {reg.name} --agility {ag['agility']:g}` plans them (refined) and flown together "
+                  "in a `BatchSimulator`. "
                   "`align_deg`: angle between the plan's body z and the thrust direction its translation needs; "
                   "`attitude_error_deg`: planned vs flown attitude; errors in m, times in s, speeds in m/s "
                   "(tracking, saturation and attitude over the courses that did not crash).", "",
@@ -232,6 +254,6 @@ def markdown(payload: dict) -> str:
 
         lines += ["", f"## Speed sweep (`{sw['physics']}` physics, {sw['courses']} courses per point)", "",
                   "The same measures against the agility setting, from the gentle regime (1) to where the models "
-                  "break; `finetune_sweep.png` plots them.", "", sweep_markdown(sw["results"]), "",
-                  "![speed sweep](finetune_sweep.png)"]
+                  f"break; `{stem}_sweep.png` plots them.", "", sweep_markdown(sw["results"]), "",
+                  f"![speed sweep]({stem}_sweep.png)"]
     return "\n".join(lines)

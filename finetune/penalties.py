@@ -12,7 +12,18 @@ Magnus-4 integration (world attitude ``R = R0 R_rel(t)``):
 * collective thrust ``f = m |a + g e3|`` within ``[thrust_min, thrust_max]``;
 * angular rate ``|omega| <= omega_max``; tilt ``angle(R e3, e3) <= tilt_max`` (as
   ``e3 . R e3 >= cos tilt_max``); moments ``tau = J omega_dot + omega x J omega`` within
-  ``|tau_i| <= moment_max_i`` per body axis.
+  ``|tau_i| <= moment_max_i`` per body axis;
+* body rates at the ends: the body rates a quadrotor flying the plan's translation needs follow from
+  its jerk (flatness: ``omega_x = -m j_b,y / f``, ``omega_y = m j_b,x / f`` with the body jerk
+  ``j_b = R^T j = a_b' + omega x a_b``, ``a_b' = v'' + omega' x v + omega x v'`` and ``f = F_b,z``);
+  ``c_end_rate = mean_{k in {0, M}} |omega_xy - omega_flat,xy|^2 / omega_max^2``. The plan's own
+  rates at the ends are its boundary twist's, which consecutive segments share; where each segment's
+  translation asks for those rates too, segments meet without a step in the body rate the controller
+  is asked for (the jerk, a free coefficient of each segment, would otherwise jump there: at 1.5 m/s
+  through the waypoints nine tenths of the rotor saturation came within 0.3 s after such a junction);
+* rotor thrusts ``f_rot = mixer^-1 (f, tau)`` (what the four rotors must give for that collective
+  thrust and those moments) within ``[rotor_min, rotor_max]``: the collective and moment bounds can
+  each hold while one rotor saturates (a large yaw or roll moment at high collective thrust).
 
 Each ``c_i`` is ``mean_k`` of squared ReLU excesses (normalized to be dimensionless), so it is zero
 exactly when the constraint holds at every collocation point and positive otherwise; stage 2 puts
@@ -33,7 +44,7 @@ from quad_sim.model import GRAVITY
 from se3gym._checks import check_tensor
 from se3gym.trajectory import TwistPolynomial
 
-QUAD_TERMS = ("align", "rate", "tilt", "thrust", "moment")
+QUAD_TERMS = ("align", "rate", "tilt", "thrust", "moment", "rotor", "end_rate")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -47,6 +58,9 @@ class QuadLimits:
         thrust_min, thrust_max: collective-thrust bounds [N].
         moment_max: per-axis moment bounds (3,) [N m].
         gravity: [m/s^2].
+        rotor_min, rotor_max: per-rotor thrust bounds [N].
+        mixer_inv: (4, 4) rotor thrusts of (collective thrust, moments) (``QuadParams.mixer_inv``),
+            as nested tuples; None: no rotor term (it is 0).
     """
 
     mass: float
@@ -57,6 +71,9 @@ class QuadLimits:
     thrust_max: float = 1.0
     moment_max: tuple[float, float, float] = (1.0, 1.0, 1.0)
     gravity: float = GRAVITY
+    rotor_min: float = 0.0
+    rotor_max: float = 1.0
+    mixer_inv: tuple | None = None
 
     def __post_init__(self) -> None:
         for name in ("mass", "omega_max", "tilt_max", "thrust_max", "gravity"):
@@ -72,23 +89,32 @@ class QuadLimits:
             if len(v) != 3 or not all(math.isfinite(x) and x > 0 for x in v):
                 raise ValueError(f"QuadLimits.{name} must be 3 finite numbers > 0, got {getattr(self, name)!r}")
             object.__setattr__(self, name, v)
+        if not (math.isfinite(self.rotor_max) and 0 <= self.rotor_min < self.rotor_max):
+            raise ValueError(f"QuadLimits needs 0 <= rotor_min < rotor_max, got {self.rotor_min}, {self.rotor_max}")
+        if self.mixer_inv is not None:
+            m = np.asarray(self.mixer_inv, dtype=float)
+            if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+                raise ValueError(f"QuadLimits.mixer_inv must be a finite 4x4 matrix, got shape {m.shape}")
+            object.__setattr__(self, "mixer_inv", tuple(tuple(float(x) for x in row) for row in m))
 
     @classmethod
     def from_params(cls, params, *, omega_max: float = 3.0, tilt_max_deg: float = 30.0,
                     thrust_min_weight: float = 0.3, thrust_margin: float = 0.8,
-                    moment_margin: float = 0.5) -> "QuadLimits":
+                    moment_margin: float = 0.5, rotor_margin: float = 0.9) -> "QuadLimits":
         """Limits from ``quad_sim.QuadParams``: thrust within ``[thrust_min_weight m g,
         thrust_margin * 4 * rotor thrust_max]``; each moment bound is ``moment_margin`` times the
         largest moment the mixer makes about that axis with rotor thrusts in ``[0, thrust_max]``
         around the mid thrust (``sum_r |mixer[axis, r]| thrust_max / 2``), leaving headroom for the
-        controller."""
+        controller; each rotor's thrust within ``[rotor thrust_min, rotor_margin * thrust_max]``."""
         mg = params.mass * params.gravity
         f_hi = thrust_margin * 4.0 * params.thrust_max
         mix = np.abs(np.asarray(params.mixer)[1:])  # (3, 4): rotor thrusts -> moments
         tau = moment_margin * mix.sum(-1) * params.thrust_max / 2.0
         return cls(mass=float(params.mass), inertia=tuple(float(j) for j in params.inertia), omega_max=omega_max,
                    tilt_max=math.radians(tilt_max_deg), thrust_min=thrust_min_weight * mg, thrust_max=f_hi,
-                   moment_max=tuple(float(t) for t in tau), gravity=float(params.gravity))
+                   moment_max=tuple(float(t) for t in tau), gravity=float(params.gravity),
+                   rotor_min=float(params.thrust_min), rotor_max=rotor_margin * float(params.thrust_max),
+                   mixer_inv=tuple(map(tuple, np.asarray(params.mixer_inv, dtype=float))))
 
     def as_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -126,7 +152,8 @@ class QuadState:
 
     ``R`` world attitude (3, 3); ``omega``, ``omega_dot`` body rate [rad/s], [rad/s^2];
     ``a_world`` [m/s^2]; ``F_body`` desired force in body coordinates [N]; ``thrust`` ``|F|`` [N];
-    ``moment`` [N m].
+    ``moment`` [N m]; ``jerk_body`` the translation's jerk in body coordinates [m/s^3] (None: not
+    computed, the end-rate term is then 0).
     """
 
     R: Tensor
@@ -136,6 +163,7 @@ class QuadState:
     F_body: Tensor
     thrust: Tensor
     moment: Tensor
+    jerk_body: Tensor | None = None
 
 
 def quad_state(plan: TwistPolynomial, R0: Tensor, limits: QuadLimits, points: int = 32) -> QuadState:
@@ -149,23 +177,36 @@ def quad_state(plan: TwistPolynomial, R0: Tensor, limits: QuadLimits, points: in
     tau = torch.arange(points + 1, dtype=plan.dtype, device=plan.device) / points
     xi = plan.twist(tau=tau, order=0)  # (..., P, 6)
     xid = plan.twist(tau=tau, order=1)
+    xidd = plan.twist(tau=tau, order=2)
     R = R0[..., None, :, :] @ plan.poses(points)[..., :3, :3]  # (..., P, 3, 3)
     omega, v = xi[..., :3], xi[..., 3:]
-    a_body = xid[..., 3:] + torch.linalg.cross(omega, v)
+    cross = torch.linalg.cross
+    a_body = xid[..., 3:] + cross(omega, v)
+    a_body_dot = xidd[..., 3:] + cross(xid[..., :3], v) + cross(omega, xid[..., 3:])
+    jerk_body = a_body_dot + cross(omega, a_body)
     a_world = (R @ a_body[..., None])[..., 0]
     F_world = desired_force(a_world, limits.mass, limits.gravity)
     F_body = (R.transpose(-1, -2) @ F_world[..., None])[..., 0]
     return QuadState(R=R, omega=omega, omega_dot=xid[..., :3], a_world=a_world, F_body=F_body,
-                     thrust=F_world.norm(dim=-1), moment=body_moments(omega, xid[..., :3], limits.inertia))
+                     thrust=F_world.norm(dim=-1), moment=body_moments(omega, xid[..., :3], limits.inertia),
+                     jerk_body=jerk_body)
 
 
 def _sq(x: Tensor) -> Tensor:
     return torch.relu(x).square()
 
 
+def rotor_thrusts(st: QuadState, limits: QuadLimits) -> Tensor:
+    """(..., M+1, 4) rotor thrusts [N] for the plan's collective thrust and moments (needs ``mixer_inv``)."""
+    A = torch.as_tensor(limits.mixer_inv, dtype=st.moment.dtype, device=st.moment.device)
+    u = torch.cat((st.thrust[..., None], st.moment), -1)
+    return u @ A.T
+
+
 def quad_terms(st: QuadState, limits: QuadLimits) -> dict[str, Tensor]:
-    """Per-problem penalties ``c_align, c_rate, c_tilt, c_thrust, c_moment`` (each (...), >= 0) of
-    :func:`quad_state` output (module docstring); zero iff the constraint holds at every point."""
+    """Per-problem penalties ``c_align, c_rate, c_tilt, c_thrust, c_moment, c_rotor`` (each (...), >= 0)
+    of :func:`quad_state` output (module docstring); zero iff the constraint holds at every point
+    (``c_rotor`` is 0 without ``limits.mixer_inv``)."""
     mg = limits.mass * limits.gravity
     cos_max = math.cos(limits.tilt_max)
     m_max = torch.as_tensor(limits.moment_max, dtype=st.moment.dtype, device=st.moment.device)
@@ -175,7 +216,39 @@ def quad_terms(st: QuadState, limits: QuadLimits) -> dict[str, Tensor]:
         "tilt": _sq((cos_max - st.R[..., 2, 2]) / (1.0 - cos_max)).mean(-1),
         "thrust": (_sq(st.thrust / limits.thrust_max - 1.0) + _sq((limits.thrust_min - st.thrust) / mg)).mean(-1),
         "moment": _sq(st.moment.abs() / m_max - 1.0).sum(-1).mean(-1),
+        "rotor": _rotor_term(st, limits),
+        "end_rate": _end_rate_term(st, limits),
     }
+
+
+def flat_body_rates(st: QuadState, limits: QuadLimits) -> Tensor:
+    """(..., M+1, 2) the body rates (omega_x, omega_y) [rad/s] the translation's jerk asks of a
+    quadrotor at the plan's attitude (module docstring); the collective thrust ``F_b,z`` is clamped at
+    0.1 m g from below (a free fall has no defined rate)."""
+    f = st.F_body[..., 2].clamp_min(0.1 * limits.mass * limits.gravity)
+    j = st.jerk_body
+    return torch.stack((-limits.mass * j[..., 1] / f, limits.mass * j[..., 0] / f), -1)
+
+
+def rate_mismatch(st: QuadState, limits: QuadLimits) -> Tensor:
+    """(..., M+1) ``|omega_xy - omega_flat,xy|`` [rad/s]: the plan's body rates against those its
+    translation asks for (:func:`flat_body_rates`)."""
+    return (st.omega[..., :2] - flat_body_rates(st, limits)).norm(dim=-1)
+
+
+def _end_rate_term(st: QuadState, limits: QuadLimits) -> Tensor:
+    if st.jerk_body is None:
+        return torch.zeros_like(st.thrust[..., 0])
+    d = st.omega[..., [0, -1], :2] - flat_body_rates(st, limits)[..., [0, -1], :]
+    return (d.square().sum(-1) / limits.omega_max**2).mean(-1)
+
+
+def _rotor_term(st: QuadState, limits: QuadLimits) -> Tensor:
+    if limits.mixer_inv is None:
+        return torch.zeros_like(st.thrust[..., 0])
+    f = rotor_thrusts(st, limits) / limits.rotor_max
+    lo = limits.rotor_min / limits.rotor_max
+    return (_sq(f - 1.0) + _sq(lo - f)).sum(-1).mean(-1)
 
 
 def alignment_angle(st: QuadState) -> Tensor:

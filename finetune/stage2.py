@@ -3,8 +3,8 @@
 From stage 1's checkpoint, on the same quadrotor problems, the loss is stage 1's (the generator's
 augmented Lagrangian) plus
 
-    sum_{i in align, rate, tilt, thrust, moment} mean(lambda_i c_i + rho_i / 2 c_i^2)
-    + w_anchor mean(anchor(plan, plan_stage1))
+    sum_{i in align, rate, tilt, thrust, moment, rotor, end_rate} mean(lambda_i c_i + rho_i / 2 c_i^2)
+    + w_anchor mean(anchor(plan, plan_stage1)) + w_duration mean(((T - T_stage1) / T_stage1)^2)
 
 with the quadrotor terms ``c_i`` of :mod:`finetune.penalties` (all ``>= 0``, so ``phi(c) = c`` as in
 ``se3gym.generator.losses``), their multipliers updated online by the same projected rule
@@ -42,8 +42,12 @@ class QuadPenaltyConfig:
         thrust_min_weight: least collective thrust as a fraction of the weight [-].
         thrust_margin: largest collective thrust as a fraction of the four rotors' maximum [-].
         moment_margin: moment bounds as a fraction of the mixer's largest moments [-].
+        rotor_margin: largest rotor thrust as a fraction of a rotor's maximum [-].
         points: collocation intervals M of the quadrotor terms.
         w_anchor: weight of the anchor term [-]; anchor_points: its sample intervals.
+        w_duration: weight of ``((T - T_ref) / T_ref)^2`` beside the anchor [-] (T_ref the frozen
+            reference's duration): holds the durations where the anchor's weak duration part lets the
+            penalties buy feasibility with slower plans (0: off).
         anchor: checkpoint of the frozen reference (stage 1); "" uses the stage's ``init``.
         lambda0, rho, eta, lambda_max: dicts over ``QUAD_TERMS``.
     """
@@ -53,8 +57,10 @@ class QuadPenaltyConfig:
     thrust_min_weight: float = 0.3
     thrust_margin: float = 0.8
     moment_margin: float = 0.5
+    rotor_margin: float = 0.9
     points: int = 32
     w_anchor: float = 1.0
+    w_duration: float = 0.0
     anchor_points: int = 16
     anchor: str = ""
     lambda0: dict = field(default_factory=lambda: _per_term(100.0))
@@ -68,8 +74,10 @@ class QuadPenaltyConfig:
             if set(d) != set(QUAD_TERMS) or not all(math.isfinite(float(v)) and float(v) >= 0 for v in d.values()):
                 raise ValueError(f"{name} must map each of {QUAD_TERMS} to a finite number >= 0, got {getattr(self, name)!r}")
             object.__setattr__(self, name, {k: float(v) for k, v in d.items()})
-        if not (math.isfinite(self.w_anchor) and self.w_anchor >= 0):
-            raise ValueError(f"w_anchor must be finite and >= 0, got {self.w_anchor!r}")
+        for name in ("w_anchor", "w_duration"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
         for name in ("points", "anchor_points"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be an int >= 1, got {getattr(self, name)!r}")
@@ -77,7 +85,7 @@ class QuadPenaltyConfig:
     def limits(self, params) -> QuadLimits:
         return QuadLimits.from_params(params, omega_max=self.omega_max, tilt_max_deg=self.tilt_max_deg,
                                       thrust_min_weight=self.thrust_min_weight, thrust_margin=self.thrust_margin,
-                                      moment_margin=self.moment_margin)
+                                      moment_margin=self.moment_margin, rotor_margin=self.rotor_margin)
 
 
 class QuadMultipliers(Multipliers):
@@ -125,6 +133,10 @@ class Stage2Objective(Objective):
             ref_plan, _ = self.ref(batch.boundary(), batch.W)
         a = anchor(plan, ref_plan.detach(), batch.W, q.anchor_points)
         loss = loss + q.w_anchor * a.mean()
+        dT = ((plan.T - ref_plan.T.detach()) / ref_plan.T.detach()).square()
+        if q.w_duration > 0:
+            loss = loss + q.w_duration * dT.mean()
+        means["duration_change"] = float(dT.detach().sqrt().mean())
         means.update({k: float(v.detach().mean()) for k, v in terms.items()})
         means["anchor"] = float(a.detach().mean())
         means["loss"] = float(loss.detach())

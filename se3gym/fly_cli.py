@@ -20,8 +20,8 @@ import numpy as np
 REACH_TOLERANCE = 0.05
 #: Most waypoints of a random course (each is one planned and flown segment).
 MAX_WAYPOINTS = 64
-DEFAULT_WAYPOINTS = 6  # the main job's random course: ~3-4 m
-DEFAULT_AGILITY = 3.5  # the default task's (SE3Waypoints-v0) and the agile fine-tuning's setting
+DEFAULT_WAYPOINTS = 6  # the main job's random course
+DEFAULT_REGIME = "agile"  # se3gym.envs.units.REGIMES
 
 
 def add_course_args(p: argparse.ArgumentParser) -> None:
@@ -33,18 +33,26 @@ def add_course_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--waypoints", type=int_range(1, MAX_WAYPOINTS), default=DEFAULT_WAYPOINTS,
                    help=f"waypoints of the random course, 1..{MAX_WAYPOINTS}")
     p.add_argument("--seed", type=int_range(0), default=0, help="seed of the random course and replanning")
+    p.add_argument("--regime", choices=("gentle", "agile", "sprint"), default=DEFAULT_REGIME,
+                   help="flight regime (se3gym.envs.units.REGIMES): its planning units, random-course legs, pass "
+                        "speed and fine-tuned model. gentle: agility 1, 0.25 m unit, legs 0.35-0.6 m (<= 0.5 m/s); "
+                        "agile: the same courses at agility 3.5 (<= 1.75 m/s, 12 m/s^2); sprint: racing courses (legs "
+                        "1-1.5 m turning <= 60 deg, 1.6 m/s through the waypoints) at agility 4 on the 0.5 m unit "
+                        "(<= 4 m/s, 32 m/s^2 in the planning limits), flown as their poly4d fit")
     p.add_argument("--checkpoint", default="auto",
-                   help="generator checkpoint: 'auto' (default: 'agile' at --agility >= 2, else 'stage2'), 'agile' "
-                        "(fine-tuned at agility 3.5, assets/generator_quad_agile.pt), 'stage2' (fine-tuned in the "
-                        "gentle regime, assets/generator_quad_stage2.pt), 'stage1', 'pretrained' "
+                   help="generator checkpoint: 'auto' (default: the regime's fine-tuned model; with the 0.25 m unit "
+                        "'agile' at --agility >= 2, else 'stage2'), 'sprint' (assets/generator_quad_sprint.pt), "
+                        "'agile' (fine-tuned at agility 3.5, assets/generator_quad_agile.pt), 'stage2' (fine-tuned "
+                        "in the gentle regime, assets/generator_quad_stage2.pt), 'stage1', 'pretrained' "
                         "(assets/generator.pt) or a path")
     p.add_argument("--replan", type=float, nargs="?", const=0.3, default=None, metavar="FRACTION",
                    help="replan at this fraction of every segment towards a moved goal (default 0.3 if given)")
     p.add_argument("--no-refine", action="store_true", help="fly the raw network plans (no exact-pose refinement)")
-    p.add_argument("--agility", type=float, default=DEFAULT_AGILITY,
-                   help="planning time unit 1/agility: speeds x agility (<= 0.5 m/s at 1), accelerations x "
-                        "agility^2 (<= 1 m/s^2), body rates x agility (<= 3 rad/s), durations / agility; the "
-                        "default 3.5 reaches 1.75 m/s, 12 m/s^2, 10.5 rad/s (1: the gentle regime)")
+    p.add_argument("--agility", type=float, default=None,
+                   help="planning time unit 1/agility (default: the regime's): speeds x agility (<= 0.5 m/s at 1 "
+                        "with the 0.25 m unit), accelerations x agility^2 (<= 1 m/s^2), body rates x agility "
+                        "(<= 3 rad/s), durations / agility; 3.5 with the 0.25 m unit reaches 1.75 m/s, 12 m/s^2, "
+                        "10.5 rad/s; the pass speed scales with it")
 
 
 def build_parser(p: argparse.ArgumentParser) -> None:
@@ -52,6 +60,10 @@ def build_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--physics", choices=("ideal", "realistic", "windy"), default="ideal",
                    help="the world flown in (quad_sim.presets): ideal; realistic (drag, light turbulence, mocap "
                         "noise, 10 ms latency, +-10 %% parameters); windy (outdoor wind and gusts)")
+    p.add_argument("--reference", choices=("auto", "plan", "poly4d"), default="auto",
+                   help="what the controller tracks: the planned segments laid end to end ('plan'), or their "
+                        "poly4d fit, continuous through snap, as the Crazyflie flies an upload (se3gym export; "
+                        "'poly4d'); 'auto': the regime's (poly4d for sprint, plan otherwise)")
     p.add_argument("--wind", type=float, nargs=3, default=None, metavar=("FX", "FY", "FZ"),
                    help="constant wind force on the vehicle [N], world frame")
     p.add_argument("--rrd", type=Path, default=Path("flight.rrd"), help="Rerun recording to write")
@@ -62,13 +74,21 @@ def build_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="replace an existing file under assets/ or docs/results/")
 
 
-AGILE_FROM = 2.0  # --checkpoint auto flies the agile fine-tuned model from this agility on
+AGILE_FROM = 2.0  # --checkpoint auto flies the agile fine-tuned model from this agility on (0.25 m unit)
 
 
-def checkpoint_name(name: str, agility: float) -> str:
-    """``--checkpoint``'s model: ``auto`` is ``agile`` at ``agility >= AGILE_FROM``, else ``stage2``
-    (each fine-tuned for its regime: the network does not see the agility)."""
-    return ("agile" if agility >= AGILE_FROM else "stage2") if name == "auto" else name
+def checkpoint_name(name: str, agility: float, regime_name: str = "agile") -> str:
+    """``--checkpoint``'s model: ``auto`` is the regime's fine-tuned model; with the 0.25 m length unit
+    (gentle and agile regimes) ``agile`` at ``agility >= AGILE_FROM``, else ``stage2`` (each fine-tuned
+    for its setting: the network does not see the agility)."""
+    from se3gym.envs.units import QUAD_LENGTH_UNIT, regime
+
+    if name != "auto":
+        return name
+    r = regime(regime_name)
+    if r.length_unit == QUAD_LENGTH_UNIT:
+        return "agile" if agility >= AGILE_FROM else "stage2"
+    return r.checkpoint
 
 
 def load_generator(name: str):
@@ -99,18 +119,24 @@ def plan_from_args(args: argparse.Namespace):
     """Plan the course the :func:`add_course_args` options name: (course, CoursePlan in SI, the
     vehicle, per plan the refined plans that stopped above tolerance, planning wall time [s])."""
     import quad_sim
-    from se3gym.envs.course import check_twist_limits, load_course, random_course
+    from se3gym.envs.course import check_twist_limits, load_course
     from se3gym.envs.synthesis import plan_course
-    from se3gym.envs.units import PlanningUnits
+    from se3gym.envs.units import regime
 
     if args.replan is not None and not 0.0 < args.replan < 1.0:
         raise ValueError(f"--replan must be a fraction in (0, 1), got {args.replan}")
-    course = load_course(args.course) if args.course else random_course(args.waypoints, seed=args.seed)
-    args.checkpoint = checkpoint_name(args.checkpoint, args.agility)  # what the JSON and the report name
+    r = regime(args.regime)
+    if args.agility is None:
+        args.agility = r.agility
+    if not (np.isfinite(args.agility) and args.agility > 0):
+        raise ValueError(f"--agility must be a finite number > 0, got {args.agility}")
+    units = r.units(args.agility)
+    course = (load_course(args.course) if args.course
+              else r.course(args.waypoints, seed=args.seed))
+    args.checkpoint = checkpoint_name(args.checkpoint, args.agility, args.regime)  # what the JSON and the report name
     gen = load_generator(args.checkpoint)
     gen.eval()
     quad = quad_sim.Quadrotor.crazyflie()
-    units = PlanningUnits.agile(args.agility)
     check_twist_limits(course, gen.cfg.limits, units)
     W = units.metric(quad.params.mass, quad.params.inertia)
     refine = not args.no_refine
@@ -132,12 +158,14 @@ def plan_from_args(args: argparse.Namespace):
         print(f"compiled the planning kernels in {compile_s:.0f} s")
     t0 = time.perf_counter()
     plan = plan_course(course, planner, W, units, replan_fraction=args.replan, seed=args.seed,
-                       pass_speed=0.15 * args.agility)
+                       pass_speed=r.pass_speed_at(args.agility))
     return course, plan, quad, not_converged, time.perf_counter() - t0
 
 
 def run(args: argparse.Namespace) -> int:
     import torch
+
+    from se3gym.envs.units import regime
 
     import quad_sim
     from se3gym import outputs
@@ -150,7 +178,9 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     course, plan, quad, not_converged, plan_s = plan_from_args(args)
     refine = not args.no_refine
-    ref = plan.reference(dt=0.01)
+    if args.reference == "auto":
+        args.reference = "poly4d" if regime(args.regime).smooth else "plan"
+    ref = plan.reference(dt=0.01, smooth=args.reference == "poly4d")
     extra = {"wind_force": tuple(args.wind)} if args.wind else {}
     disturbance = quad_sim.preset(args.physics, seed=args.seed, **extra)
     controller = quad_sim.GeometricController(quad.params, quad_sim.controller_config(args.physics))
@@ -181,6 +211,9 @@ def run(args: argparse.Namespace) -> int:
         "checkpoint": args.checkpoint,
         "physics": args.physics,
         "agility": args.agility,
+        "regime": args.regime,
+        "reference": args.reference,
+        "length_unit": regime(args.regime).length_unit,
         "mean_speed": float(np.mean(np.linalg.norm(log.velocity, axis=1))),
         "max_speed": float(np.linalg.norm(log.velocity, axis=1).max()),
         "attitude_error_deg": float(att.mean()),
@@ -219,7 +252,8 @@ def _print_table(s: dict) -> None:
         ("recording", s["rrd"] or "-"),
     ]
     w = max(len(r[0]) for r in rows)
-    print(f"se3gym fly — checkpoint {s['checkpoint']}, {s['physics']} physics, seed {s['seed']}"
+    print(f"se3gym fly — {s['regime']} regime (agility {s['agility']:g}, {s['length_unit']:g} m unit), checkpoint "
+          f"{s['checkpoint']}, {s['physics']} physics, {s['reference']} reference, seed {s['seed']}"
           + (f", replanning at {s['replan']:.2f}" if s["replan"] else ""))
     for k, v in rows:
         print(f"  {k:<{w}}  {v}")

@@ -65,6 +65,19 @@ def test_fly_on_shipped_defaults(tmp_path):
     assert any("body" in e for e in counts) and sum(counts.values()) > 100
 
 
+def test_fly_sprint_regime(tmp_path):
+    """``--regime sprint``: 1-1.5 m legs on the 0.5 m unit, the sprint model, the poly4d reference,
+    above 1.5 m/s mean with every waypoint reached."""
+    out = _run("fly", "--json", "--regime", "sprint", "--no-rrd", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert (res["regime"], res["checkpoint"], res["reference"], res["length_unit"], res["agility"]) == \
+        ("sprint", "sprint", "poly4d", 0.5, 4.0)
+    assert res["waypoints_reached"] == res["waypoints"] == 6 and not res["crashed"]
+    assert res["mean_speed"] > 1.5 and res["rms_tracking_error"] < 0.02
+    assert "sprint regime" in out.stdout
+
+
 def test_fly_with_replanning_wind_and_png(tmp_path, untrained_checkpoint):
     out = _run("fly", "--json", "--checkpoint", str(untrained_checkpoint), "--replan", "--wind", "0.01", "0", "0",
                "--agility", "1", "--waypoints", "3", "--seed", "5", "--rrd", str(tmp_path / "r.rrd"), "--png", str(tmp_path / "f.png"),

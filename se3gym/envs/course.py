@@ -24,13 +24,22 @@ from pathlib import Path
 
 import numpy as np
 
-from se3gym.envs.units import QUAD_LENGTH_UNIT
+from se3gym.envs.units import QUAD_LENGTH_UNIT, SEGMENT_UNITS, SPRINT_LENGTH_UNIT
 
 #: Lowest waypoint altitude [m]: below it the vehicle would touch the floor.
 MIN_ALTITUDE = 0.15
-#: Longest segment one plan can cover [m]: the generator's training translation radius (3 planning
-#: units) at the quadrotor's planning unit; longer legs must be split into more waypoints.
-MAX_SEGMENT = 3.0 * QUAD_LENGTH_UNIT
+#: Longest segment one plan can cover [m] at the default planning length unit: the generator's
+#: training translation radius (:data:`SEGMENT_UNITS` planning lengths); longer legs must be split
+#: into more waypoints, or planned with a larger length unit (:func:`max_segment`).
+MAX_SEGMENT = SEGMENT_UNITS * QUAD_LENGTH_UNIT
+#: Longest leg a course may have at all [m]: one segment at the largest shipped length unit (the
+#: sprint regime's); :func:`check_legs` holds a course to the length unit it is planned with.
+MAX_LEG = SEGMENT_UNITS * SPRINT_LENGTH_UNIT
+
+
+def max_segment(length_unit: float = QUAD_LENGTH_UNIT) -> float:
+    """Longest segment [m] one plan covers at a planning ``length_unit`` [m]."""
+    return SEGMENT_UNITS * float(length_unit)
 
 
 def _vec(x, n: int, what: str) -> np.ndarray:
@@ -87,15 +96,20 @@ class Course:
             where = "the start" if i == 0 else f"waypoint {i}"
             raise ValueError(f"{where} is unreachable: altitude {pts[i, 2]:.3f} m is below {MIN_ALTITUDE} m")
         legs = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-        far = np.nonzero(legs > MAX_SEGMENT)[0]
+        far = np.nonzero(legs > MAX_LEG)[0]
         if far.size:
             i = int(far[0])
             raise ValueError(
                 f"waypoint {i + 1} is unreachable in one segment: {legs[i]:.3f} m from the previous point, "
-                f"more than {MAX_SEGMENT} m; add intermediate waypoints")
+                f"more than {MAX_LEG} m; add intermediate waypoints")
         if np.any(legs < 1e-3):
             i = int(np.nonzero(legs < 1e-3)[0][0])
             raise ValueError(f"waypoint {i + 1} coincides with the previous point")
+
+    def legs(self) -> np.ndarray:
+        """(K,) leg lengths [m] (start to waypoint 1, then between waypoints)."""
+        pts = np.vstack([self.start_position[None], self.positions])
+        return np.linalg.norm(np.diff(pts, axis=0), axis=1)
 
     @property
     def K(self) -> int:
@@ -164,17 +178,32 @@ def load_course(path: str | Path) -> Course:
     return Course.from_dict(d, source=str(p))
 
 
-def check_random_course(start, leg, altitude) -> None:
+def check_legs(course: "Course", length_unit: float = QUAD_LENGTH_UNIT) -> None:
+    """Refuse a course with a leg longer than one plan covers at ``length_unit`` [m] (:func:`max_segment`)."""
+    limit = max_segment(length_unit)
+    legs = course.legs()
+    far = np.nonzero(legs > limit + 1e-9)[0]
+    if far.size:
+        i = int(far[0])
+        hint = (f"; or plan with the {SPRINT_LENGTH_UNIT} m length unit (se3gym fly --regime sprint) for legs up to "
+                f"{max_segment(SPRINT_LENGTH_UNIT)} m" if length_unit < SPRINT_LENGTH_UNIT and legs[i] <= MAX_LEG else "")
+        raise ValueError(f"waypoint {i + 1} is unreachable in one segment: {legs[i]:.3f} m from the previous point, "
+                         f"more than {limit:g} m ({SEGMENT_UNITS:g} planning lengths of {length_unit:g} m); add "
+                         f"intermediate waypoints{hint}")
+
+
+def check_random_course(start, leg, altitude, length_unit: float = QUAD_LENGTH_UNIT) -> None:
     """Refuse random-course settings that cannot give a valid course, naming the conflict: legs
-    within (0, :data:`MAX_SEGMENT`], an altitude range above the floor (:data:`MIN_ALTITUDE`) that
-    holds the start."""
+    within (0, :func:`max_segment` of ``length_unit``], an altitude range above the floor
+    (:data:`MIN_ALTITUDE`) that holds the start."""
     start = np.asarray(start, dtype=float)
     if start.shape != (3,) or not np.all(np.isfinite(start)):
         raise ValueError(f"random course: start must be 3 finite numbers [m], got {start.tolist()}")
     lo, hi = (float(v) for v in leg)
-    if not 1e-3 <= lo <= hi <= MAX_SEGMENT:
+    limit = min(max_segment(length_unit), MAX_LEG)
+    if not 1e-3 <= lo <= hi <= limit:
         raise ValueError(f"random course: leg lengths {(lo, hi)} m must satisfy 0.001 <= lo <= hi <= "
-                         f"{MAX_SEGMENT} m (the longest segment one plan covers)")
+                         f"{limit:g} m (the longest segment one plan covers at the length unit {length_unit:g} m)")
     a_lo, a_hi = (float(v) for v in altitude)
     if not MIN_ALTITUDE <= a_lo <= a_hi:
         raise ValueError(f"random course: altitude range {(a_lo, a_hi)} m must satisfy {MIN_ALTITUDE} <= lo <= hi "
@@ -185,26 +214,36 @@ def check_random_course(start, leg, altitude) -> None:
 
 
 def random_course(K: int = 4, seed: int = 0, *, start=(0.0, 0.0, 1.0), leg=(0.35, 0.6),
-                  altitude=(0.6, 1.4), max_turn: float = math.pi / 2) -> Course:
+                  altitude=(0.6, 1.4), max_turn: float = math.pi / 2,
+                  length_unit: float = QUAD_LENGTH_UNIT, max_bend: float | None = None) -> Course:
     """A seeded random course of ``K`` waypoints.
 
-    Each leg has a length uniform in ``leg`` [m] in a random direction (elevation within ±30°);
+    Each leg has a length uniform in ``leg`` [m] in a random direction (elevation within ±30°; with
+    ``max_bend`` [rad] its azimuth turns from the previous leg's by a uniform angle within ±max_bend,
+    a racing course; None: any azimuth, reversals included);
     every waypoint stays inside ``altitude`` [m]: a leg that would leave it is mirrored in height,
     and if that leaves it too, its climb is clipped to the range (the leg keeps its length). The
     heading turns by a uniform angle in ``±max_turn`` [rad] per leg. Settings that cannot give a
-    valid course raise ``ValueError`` (:func:`check_random_course`).
+    valid course raise ``ValueError`` (:func:`check_random_course`; legs up to one segment at the
+    planning ``length_unit`` [m] the course will be planned with).
     """
     if isinstance(K, bool) or not isinstance(K, (int, np.integer)) or K < 1:
         raise ValueError(f"K must be an int >= 1, got {K!r}")
     K = int(K)
-    check_random_course(start, leg, altitude)
+    check_random_course(start, leg, altitude, length_unit)
+    if max_bend is not None and not (isinstance(max_bend, (int, float)) and 0 <= max_bend <= math.pi):
+        raise ValueError(f"random course: max_bend must be an angle in [0, pi] [rad] or None, got {max_bend!r}")
     rng = np.random.default_rng(seed)
     p = np.asarray(start, dtype=float)
     yaw = 0.0
     pos, yaws = [], []
+    prev_az = None
     for _ in range(K):
         length = rng.uniform(*leg)
         az, el = rng.uniform(-math.pi, math.pi), rng.uniform(-math.pi / 6, math.pi / 6)
+        if max_bend is not None:  # the same draws, the azimuth taken relative to the previous leg's
+            az = az if prev_az is None else prev_az + az * max_bend / math.pi
+            prev_az = az
         d = length * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
         if not altitude[0] <= p[2] + d[2] <= altitude[1]:
             d[2] = -d[2]
@@ -248,12 +287,14 @@ def pass_through_twists(course: Course, speed: float = 0.15) -> tuple[np.ndarray
 
 
 def check_twist_limits(course: Course, limits, units) -> None:
-    """Refuse given boundary twists beyond the generator's dynamic limits (which it would otherwise
-    have to clamp): ``limits`` a :class:`~se3gym.problem.Limits`-like object with ``bounds(order)``
-    in planning units, ``units`` the :class:`~se3gym.envs.units.PlanningUnits`. The error names the
-    waypoint, the part and both values in SI."""
+    """Refuse legs longer than one plan covers in ``units`` (:func:`check_legs`) and given boundary
+    twists beyond the generator's dynamic limits (which it would otherwise have to clamp): ``limits``
+    a :class:`~se3gym.problem.Limits`-like object with ``bounds(order)`` in planning units, ``units``
+    the :class:`~se3gym.envs.units.PlanningUnits`. The error names the waypoint, the part and both
+    values in SI."""
     import torch
 
+    check_legs(course, units.length)
     ell = float(units.length)
     tau = float(units.time)
     for name, arr, order, unit in (("twist", course.twists, 0, ("rad/s", "m/s")),

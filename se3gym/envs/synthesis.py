@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from se3gym.envs.course import Course, pass_through_twists
+from se3gym.envs.course import Course, check_legs, pass_through_twists
 from se3gym.envs.units import PlanningUnits
 from se3gym.trajectory import Boundary, TwistPolynomial
 
@@ -53,6 +53,10 @@ class Segment:
         return self.g0 @ self.poly.end_pose(n_steps).detach().cpu().numpy()
 
 
+#: Longest poly4d piece [s] of a smoothed reference (:meth:`CoursePlan.reference`).
+SMOOTH_PIECE = 0.25
+
+
 @dataclass
 class CoursePlan:
     """The segments of a course, in flight order; ``goals`` (K, 4, 4) are the final goals."""
@@ -67,12 +71,31 @@ class CoursePlan:
     def plan_ms_per_segment(self) -> float:
         return float(np.mean([s.plan_ms for s in self.segments])) if self.segments else 0.0
 
-    def reference(self, dt: float = 0.01):
-        """The whole plan as one ``quad_sim.FlatReference`` (segments laid end to end)."""
+    def reference(self, dt: float = 0.01, smooth: bool = False, max_piece: float = SMOOTH_PIECE):
+        """The whole plan as one ``quad_sim.FlatReference`` (segments laid end to end).
+
+        With ``smooth`` the reference is the Crazyflie's poly4d fit of it (``quad_sim.poly4d.fit``:
+        7th-degree pieces of at most ``max_piece`` [s] per segment, continuous through snap where
+        they meet, exact in position, velocity and acceleration at both ends), which is what the
+        vehicle's high-level commander would fly from an upload (``se3gym export``). Segments meet
+        with continuous twist and twist derivative, but each chooses its own jerk, so the body rate
+        a quadrotor must fly steps where they meet; the fit spreads that step over the neighbouring
+        pieces, within a fraction of a millimetre of the plan.
+        """
         from quad_sim import FlatReference
         from quad_sim.flatness import reference_from_twist
 
-        return FlatReference.concatenate([reference_from_twist(s.poly, s.g0, dt) for s in self.segments])
+        ref = FlatReference.concatenate([reference_from_twist(s.poly, s.g0, dt) for s in self.segments])
+        if not smooth:
+            return ref
+        from quad_sim.poly4d import fit, piece_breaks
+
+        t = ref.t - ref.t[0]
+        yaw = np.unwrap(ref.yaw)
+        pieces = fit(t, np.column_stack([ref.x, yaw]), piece_breaks([float(s.poly.T) for s in self.segments], max_piece),
+                     velocity=np.column_stack([ref.x_dot, ref.yaw_dot]),
+                     acceleration=np.column_stack([ref.x_ddot, ref.yaw_ddot]))
+        return pieces.reference(dt).shifted(float(ref.t[0]))
 
     def planned_poses(self, dt: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
         """The planned SE(3) motion on the grid of :meth:`reference` (segments laid end to end):
@@ -137,6 +160,7 @@ def plan_course(course: Course, planner: Planner, W: Tensor, units: PlanningUnit
     """
     if replan_fraction is not None and not 0.0 < replan_fraction < 1.0:
         raise ValueError(f"replan_fraction must be in (0, 1), got {replan_fraction}")
+    check_legs(course, units.length)
     rng = np.random.default_rng(seed)
     xiT_all, dxiT_all = pass_through_twists(course, pass_speed)
     goals = course.poses()

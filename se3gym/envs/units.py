@@ -38,10 +38,15 @@ from torch import Tensor
 from se3gym.geometry import metrics
 from se3gym.trajectory import TwistPolynomial
 
-__all__ = ["QUAD_LENGTH_UNIT", "PlanningUnits"]
+__all__ = ["QUAD_LENGTH_UNIT", "REGIMES", "SEGMENT_UNITS", "SPRINT_LENGTH_UNIT", "PlanningUnits", "Regime", "regime"]
 
 #: Length unit [m] of the quadrotor planning problems (the module docstring gives the choice).
 QUAD_LENGTH_UNIT = 0.25
+#: The sprint regime's length unit [m]: legs up to 1.5 m (W_quad's rotational block J / (m ell^2) is then
+#: (3.0, 3.3, 5.4)e-3, below pretraining's range: the sprint fine-tuning adapts the generator to it).
+SPRINT_LENGTH_UNIT = 0.5
+#: Longest segment in planning lengths (the generator's training ball of relative translations).
+SEGMENT_UNITS = 3.0
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -87,7 +92,7 @@ class PlanningUnits:
         (w0, v0), (w1, v1) = lim.bounds(0), lim.bounds(1)
         ell, tau = self.length, self.time
         return {"speed": v0 * ell / tau, "acceleration": v1 * ell / tau**2, "body_rate": w0 / tau,
-                "angular_acceleration": w1 / tau**2, "segment": 3.0 * ell, "T_max": lim.T_max * tau}
+                "angular_acceleration": w1 / tau**2, "segment": SEGMENT_UNITS * ell, "T_max": lim.T_max * tau}
 
     # --- metric --------------------------------------------------------------------------------
     def metric(self, mass: float, inertia, dtype: torch.dtype = torch.float64) -> Tensor:
@@ -170,3 +175,71 @@ class PlanningUnits:
         """A planning-unit twist polynomial in SI (rows / tau0, linear rows x ell, duration x tau0);
         its poses from I are the planning poses with translations x ell."""
         return self._poly(poly, 1.0 / self.time, self.length / self.time, self.time)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Regime:
+    """A flight regime: the planning units, the random courses and the shipped model made for them.
+
+    Attributes:
+        name: the regime's name (``se3gym fly --regime``).
+        agility: planning time unit 1 / agility (:meth:`PlanningUnits.agile`).
+        length_unit: planning length unit [m].
+        leg: leg lengths of its random courses [m] (at most ``SEGMENT_UNITS`` length units).
+        pass_speed: speed through intermediate waypoints [m/s] at ``agility`` (it scales with the agility:
+            :meth:`pass_speed_at`).
+        checkpoint: the shipped generator fine-tuned for it (``se3gym.envs.segment.CHECKPOINTS``).
+        max_bend: largest turn of a random course's direction from leg to leg [rad] (None: any,
+            reversals included; ``se3gym.envs.course.random_course``).
+        smooth: fly a course's poly4d fit (``CoursePlan.reference(smooth=True)``), as the vehicle
+            would fly an upload, instead of the segments as planned: at the sprint regime's speeds the
+            step in body rate where segments meet saturates the rotors.
+    """
+
+    name: str
+    agility: float
+    length_unit: float
+    leg: tuple[float, float]
+    pass_speed: float
+    checkpoint: str
+    max_bend: float | None = None
+    smooth: bool = False
+
+    def units(self, agility: float | None = None) -> PlanningUnits:
+        """The planning units at ``agility`` (None: the regime's)."""
+        return PlanningUnits.agile(self.agility if agility is None else agility, length=self.length_unit)
+
+    def pass_speed_at(self, agility: float | None = None) -> float:
+        """The pass-through speed [m/s] at ``agility`` (the same planning-unit speed as at the regime's)."""
+        return self.pass_speed * (1.0 if agility is None else agility / self.agility)
+
+    def env_config(self) -> dict:
+        """The ``SE3Waypoints-v0`` settings of this regime (keywords of ``gymnasium.make``)."""
+        return {"agility": self.agility, "length_unit": self.length_unit, "leg": self.leg,
+                "pass_speed": self.pass_speed, "generator": self.checkpoint, "max_bend": self.max_bend}
+
+    def course(self, K: int, seed: int = 0, **kw):
+        """A seeded random course of ``K`` waypoints with this regime's legs, bends and length unit."""
+        from se3gym.envs.course import random_course
+
+        return random_course(K, seed=seed, leg=self.leg, length_unit=self.length_unit, max_bend=self.max_bend, **kw)
+
+
+#: The shipped flight regimes. ``gentle``: today's first regime (<= 0.5 m/s, 1 m/s^2); ``agile``: the
+#: same courses 3.5x faster; ``sprint``: racing courses (legs of 1-1.5 m turning by at most 60 deg
+#: from leg to leg, 1.6 m/s through the waypoints) at agility 4 with a 0.5 m length unit.
+REGIMES = {
+    "gentle": Regime(name="gentle", agility=1.0, length_unit=QUAD_LENGTH_UNIT, leg=(0.35, 0.6), pass_speed=0.15,
+                     checkpoint="stage2"),
+    "agile": Regime(name="agile", agility=3.5, length_unit=QUAD_LENGTH_UNIT, leg=(0.35, 0.6), pass_speed=0.525,
+                    checkpoint="agile"),
+    "sprint": Regime(name="sprint", agility=4.0, length_unit=SPRINT_LENGTH_UNIT, leg=(1.0, 1.5), pass_speed=1.6,
+                     checkpoint="sprint", max_bend=math.pi / 3, smooth=True),
+}
+
+
+def regime(name: str) -> Regime:
+    """The shipped regime ``name``; ``ValueError`` names the known ones."""
+    if name not in REGIMES:
+        raise ValueError(f"unknown flight regime {name!r}; known: {', '.join(REGIMES)}")
+    return REGIMES[name]

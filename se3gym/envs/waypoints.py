@@ -47,7 +47,8 @@ class WaypointsConfig:
         n_waypoints: waypoints K of a random course [-].
         start: start position [m] (the vehicle starts hovering there, heading 0).
         leg: length range of a random course's legs [m]; altitude: its altitude range [m];
-            max_turn: largest heading change per leg [rad].
+            max_turn: largest heading change per leg [rad]; max_bend: largest change of direction from
+            leg to leg [rad] (None: any, reversals included; ``random_course``).
         pass_speed: speed through intermediate waypoints without given twists [m/s].
         length_unit: planning length unit [m] (``se3gym.envs.units``).
         agility: planning time unit 1 / agility [1/s]: speeds x agility, accelerations x agility^2,
@@ -88,6 +89,7 @@ class WaypointsConfig:
     leg: tuple[float, float] = (0.35, 0.6)
     altitude: tuple[float, float] = (0.6, 1.4)
     max_turn: float = math.pi / 2
+    max_bend: float | None = None
     pass_speed: float = 0.15
     length_unit: float = QUAD_LENGTH_UNIT
     agility: float = 3.5
@@ -144,10 +146,12 @@ class WaypointsConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"WaypointsConfig.{name} must be a finite weight >= 0, got {v!r}")
+        if self.max_bend is not None and not (isinstance(self.max_bend, (int, float)) and 0 <= self.max_bend <= math.pi):
+            raise ValueError(f"WaypointsConfig.max_bend must be an angle in [0, pi] [rad] or None, got {self.max_bend!r}")
         if self.replan_fraction is not None and not 0.0 < self.replan_fraction < 1.0:
             raise ValueError(f"WaypointsConfig.replan_fraction must be in (0, 1) or None, got {self.replan_fraction!r}")
         try:  # a config whose random courses would make reset() raise is refused here
-            check_random_course(self.start, self.leg, self.altitude)
+            check_random_course(self.start, self.leg, self.altitude, self.length_unit)
         except ValueError as exc:
             raise ValueError(f"WaypointsConfig: {exc}") from None
         if len(self.render_size) != 2 or min(self.render_size) < 16:
@@ -270,6 +274,7 @@ class SE3WaypointsEnv(gym.Env):
         if course is None:
             c = self.cfg
             return random_course(int(K), seed=int(self.np_random.integers(2**31)), start=c.start, leg=c.leg,
+                                 length_unit=c.length_unit, max_bend=c.max_bend,
                                  altitude=c.altitude, max_turn=c.max_turn)
         if isinstance(course, dict):
             course = Course.from_dict(course, source="reset option 'course'")

@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from _finetune_helpers import params, poly_from_samples
-from finetune.penalties import (QUAD_TERMS, QuadLimits, alignment_angle, anchor, body_moments,
-                                desired_force, quad_state, quad_terms)
+from finetune.penalties import (QUAD_TERMS, QuadLimits, QuadState, alignment_angle, anchor, body_moments,
+                                desired_force, flat_body_rates, quad_state, quad_terms, rotor_thrusts)
 from quad_sim.flatness import flat_to_state, reference_from_twist
 
 
@@ -30,6 +30,24 @@ def test_force_thrust_moment_parity_with_flat_to_state(dtype):
     # the flatness attitude has its body z axis along F: the alignment mismatch vanishes
     F_body = (t(st.R).transpose(-1, -2) @ F[..., None])[..., 0]
     assert float(F_body[..., :2].abs().max()) < (1e-5 if dtype == torch.float32 else 1e-12)
+
+
+def test_flat_body_rates_match_flat_to_state(dtype):
+    """At the flatness attitude, the rates the jerk asks for are flat_to_state's, so the body-rate
+    alignment term vanishes there (and only the yaw rate is free)."""
+    rng = np.random.default_rng(1)
+    a, j, s = rng.normal(size=(3, 20, 3)) * np.array([2.0, 5.0, 20.0])[:, None, None]
+    yaw, yd, ydd = rng.normal(size=(3, 20))
+    p = params()
+    fs = flat_to_state(a, j, s, yaw, yd, ydd, p.mass, p.inertia)
+    t = lambda x: torch.as_tensor(x, dtype=dtype)[None]  # noqa: E731 (one problem of 20 points)
+    R = t(fs.R)
+    st = QuadState(R=R, omega=t(fs.omega), omega_dot=t(fs.omega_dot), a_world=t(a),
+                   F_body=(R.transpose(-1, -2) @ t(fs.force)[..., None])[..., 0], thrust=t(fs.thrust), moment=t(fs.moment),
+                   jerk_body=(R.transpose(-1, -2) @ t(j)[..., None])[..., 0])
+    tol = dict(rtol=1e-4, atol=1e-5) if dtype == torch.float32 else dict(rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(flat_body_rates(st, limits()), t(fs.omega)[..., :2], **tol)
+    assert float(quad_terms(st, limits())["end_rate"]) < (1e-8 if dtype == torch.float32 else 1e-20)
 
 
 def test_world_acceleration_matches_reference_from_twist():
@@ -99,6 +117,10 @@ CASES = [
     ("thrust", (_vertical(lambda t: 15.0 * t), None, {}), (_vertical(lambda t: 40.0 * t), None, {})),
     ("thrust", (_vertical(lambda t: -6.0 * t), None, {}), (_vertical(lambda t: -7.5 * t), None, {})),
     ("moment", (_roll, None, {}), (_roll, None, {"moment_margin": 1e-3})),
+    # 15 m/s^2 up: each rotor at m (g + 15) / 4, below 0.9 of its maximum, above 0.5 of it
+    ("rotor", (_vertical(lambda t: 15.0 * t), None, {}), (_vertical(lambda t: 15.0 * t), None, {"rotor_margin": 0.5})),
+    # rolling in place: no jerk asks for that rate
+    ("end_rate", (_spin(2.0), None, {}), (_roll, None, {})),
 ]
 
 
@@ -107,6 +129,37 @@ def test_penalty_zero_when_satisfied_positive_when_violated(term, ok, bad):
     for (fn, R0, kw), positive in ((ok, False), (bad, True)):
         c, _ = _terms(fn, R0=R0, lim=limits(**kw))
         assert (float(c[term]) > 0) == positive, (term, positive, float(c[term]))
+
+
+def _state(thrust, moment):
+    """A one-point QuadState with the given collective thrust [N] and moments (3,) [N m] (level, at rest)."""
+    z = torch.zeros(1, 3, dtype=torch.float64)
+    return QuadState(R=torch.eye(3, dtype=torch.float64)[None], omega=z, omega_dot=z, a_world=z,
+                     F_body=torch.tensor([[0.0, 0.0, thrust]], dtype=torch.float64),
+                     thrust=torch.tensor([thrust], dtype=torch.float64),
+                     moment=torch.tensor([moment], dtype=torch.float64))
+
+
+def test_rotor_thrusts_invert_the_mixer():
+    p, lim = params(), limits()
+    st = _state(p.mass * p.gravity, [0.0, 0.0, 0.0])
+    torch.testing.assert_close(rotor_thrusts(st, lim), torch.full((1, 4), p.mass * p.gravity / 4, dtype=torch.float64))
+    u = np.array([0.5, 1e-3, -2e-3, 5e-4])
+    f = rotor_thrusts(_state(u[0], u[1:].tolist()), lim)[0].numpy()
+    np.testing.assert_allclose(np.asarray(p.mixer) @ f, u, rtol=1e-12, atol=1e-15)
+
+
+def test_rotor_term_binds_where_collective_and_moment_bounds_hold():
+    """At 0.75 of the four rotors' maximum with 0.45 of the largest yaw moment, thrust and moment are each
+    inside their bounds, but two rotors would have to give more than they can."""
+    p, lim = params(), limits()
+    yaw_max = float(np.abs(np.asarray(p.mixer)[3]).sum() * p.thrust_max / 2)
+    c = quad_terms(_state(0.75 * 4 * p.thrust_max, [0.0, 0.0, 0.45 * yaw_max]), lim)
+    assert float(c["thrust"]) == 0.0 and float(c["moment"]) == 0.0
+    assert float(c["rotor"]) > 0.0
+    assert float(quad_terms(_state(0.75 * 4 * p.thrust_max, [0.0, 0.0, 0.0]), lim)["rotor"]) == 0.0
+    no_mixer = QuadLimits(**{**lim.as_dict(), "mixer_inv": None})
+    assert float(quad_terms(_state(0.75 * 4 * p.thrust_max, [0.0, 0.0, 0.45 * yaw_max]), no_mixer)["rotor"]) == 0.0
 
 
 def test_penalties_differentiable_float64():
@@ -144,6 +197,10 @@ def test_limits_validation():
         QuadLimits(mass=1.0, inertia=(1, 1, 1), thrust_min=2.0, thrust_max=1.0)
     with pytest.raises(ValueError, match="inertia"):
         QuadLimits(mass=1.0, inertia=(1, -1, 1))
+    with pytest.raises(ValueError, match="rotor_min"):
+        QuadLimits(mass=1.0, inertia=(1, 1, 1), rotor_min=1.0, rotor_max=0.5)
+    with pytest.raises(ValueError, match="mixer_inv"):
+        QuadLimits(mass=1.0, inertia=(1, 1, 1), mixer_inv=((1.0, 0.0), (0.0, 1.0)))
 
 
 def test_bad_inputs_raise():

@@ -57,6 +57,22 @@ def test_stage2_lowers_its_loss(init, tmp_path):
     assert saved.meta["stage"] == "stage2" and saved.meta["step"] == 15
 
 
+def test_duration_term_adds_the_relative_duration_change(init, tmp_path):
+    ref = Generator.load(init)
+    other = Generator.load(tiny_generator(tmp_path / "other.pt", seed=3))  # another net: other durations
+    batch = fixed_set()
+    off = stage2_loss(other, ref, batch)
+    on = stage2_loss(other, ref, batch, quad=dataclasses.replace(QUAD, w_duration=1.0e4))
+    with torch.no_grad():
+        T, T_ref = other(batch.boundary(), batch.W)[0].T, ref(batch.boundary(), batch.W)[0].T
+    expected = 1.0e4 * float(((T - T_ref) / T_ref).square().mean())
+    assert expected > 0.1
+    assert on["loss"] - off["loss"] == pytest.approx(expected, rel=1e-3)  # (float32 losses)
+    assert off["duration_change"] == pytest.approx(float(((T - T_ref) / T_ref).abs().mean()), rel=1e-5)
+    with pytest.raises(ValueError, match="w_duration"):
+        QuadPenaltyConfig(w_duration=-1.0)
+
+
 def test_anchor_keeps_plans_near_stage1(init, tmp_path):
     ref = Generator.load(init)
     batch = fixed_set()
@@ -172,3 +188,27 @@ def test_shipped_configs_parse():
     for c in (c1, c2):
         assert c.finetune.export.startswith("runs/") and c.finetune.out_dir.startswith("runs/")
     assert c2.quad.lambda0["align"] > c2.quad.lambda0["rate"]
+
+
+def test_sprint_configs_and_the_shipped_chains_terms():
+    """The sprint chain (0.5 m unit) turns the rotor and body-rate terms on and holds the durations;
+    the configs of the models shipped before those terms existed keep them off, so they still make
+    those models."""
+    from finetune.stage1 import load_stage1
+    from finetune.stage2 import load_stage2
+    from se3gym.paths import ASSETS
+
+    cfgs = ASSETS / "configs"
+    s1 = load_stage1(cfgs / "finetune_stage1_sprint.toml")
+    assert s1.data.units.length == 0.5 and s1.data.displacement == 1.5
+    for name in ("finetune_stage2_sprint.toml", "finetune_stage2_sprint_tighten.toml"):
+        c = load_stage2(cfgs / name)
+        assert c.data == s1.data
+        assert c.quad.lambda0["rotor"] > 0 and c.quad.lambda0["end_rate"] > 0 and c.quad.w_duration > 0
+        assert c.finetune.export.startswith("runs/")
+    for name in ("finetune_stage2.toml", "finetune_stage2_tighten.toml", "finetune_stage2_agile.toml",
+                 "finetune_stage2_agile_tighten.toml", "finetune_stage2_agile_pose.toml"):
+        q = load_stage2(cfgs / name).quad
+        for term in ("rotor", "end_rate"):
+            assert q.lambda0[term] == q.rho[term] == q.eta[term] == 0.0, (name, term)
+        assert q.w_duration == 0.0

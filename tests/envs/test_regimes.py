@@ -1,0 +1,100 @@
+"""Flight regimes (se3gym.envs.units.REGIMES): planning units, courses and legs per regime."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from se3gym.envs.course import MAX_LEG, Course, check_twist_limits, max_segment, random_course
+from se3gym.envs.synthesis import plan_course
+from se3gym.envs.units import QUAD_LENGTH_UNIT, REGIMES, PlanningUnits, regime
+from se3gym.envs.waypoints import WaypointsConfig
+from se3gym.problem import Limits
+
+
+def _azimuth_turns(course: Course) -> np.ndarray:
+    d = np.diff(np.vstack([course.start_position[None], course.positions]), axis=0)[:, :2]
+    az = np.arctan2(d[:, 1], d[:, 0])
+    return np.abs((np.diff(az) + math.pi) % (2 * math.pi) - math.pi)
+
+
+def test_max_bend_bounds_the_turn_from_leg_to_leg():
+    bend = math.radians(60.0)
+    turns = np.concatenate([_azimuth_turns(random_course(8, seed=s, leg=(1.0, 1.5), length_unit=0.5,
+                                                         max_bend=bend)) for s in range(40)])
+    assert turns.max() <= bend + 1e-9
+    assert turns.max() > 0.8 * bend  # the bound is used, not a narrower one
+    free = np.concatenate([_azimuth_turns(random_course(8, seed=s)) for s in range(40)])
+    assert free.max() > math.radians(150.0)  # without it, near reversals occur
+    with pytest.raises(ValueError, match="max_bend"):
+        random_course(3, max_bend=4.0)
+
+
+def test_leg_limits_follow_the_length_unit():
+    assert max_segment() == 3 * QUAD_LENGTH_UNIT and max_segment(0.5) == MAX_LEG == 1.5
+    with pytest.raises(ValueError, match="0.75 m"):
+        random_course(3, leg=(1.0, 1.5))
+    c = random_course(3, seed=2, leg=(1.0, 1.5), length_unit=0.5)
+    assert np.all((c.legs() >= 1.0 - 1e-9) & (c.legs() <= 1.5 + 1e-9))
+    # a course with a 1.2 m leg is a course; planning it with the 0.25 m unit is refused, naming the way out
+    far = Course.from_dict({"waypoints": [{"position": [1.2, 0.0, 1.0]}]})
+    planner = lambda bd, W: None  # noqa: E731 (never reached)
+    with pytest.raises(ValueError, match=r"more than 0.75 m.*--regime sprint"):
+        plan_course(far, planner, PlanningUnits().metric(0.044, (3e-5, 3e-5, 6e-5)), PlanningUnits())
+    with pytest.raises(ValueError, match="more than 0.75 m"):
+        check_twist_limits(far, Limits(), PlanningUnits())
+    check_twist_limits(far, Limits(), PlanningUnits(length=0.5))
+    with pytest.raises(ValueError, match="more than 1.5 m"):
+        Course.from_dict({"waypoints": [{"position": [1.6, 0.0, 1.0]}]})
+
+
+def test_regimes_pose_their_flights():
+    agile, sprint, gentle = regime("agile"), regime("sprint"), regime("gentle")
+    # agile: the courses and pass speeds the agile evaluation always flew (0.15 m/s x agility)
+    for a in (1.0, 3.5, 5.0):
+        assert agile.pass_speed_at(a) == pytest.approx(0.15 * a)
+        assert agile.units(a) == PlanningUnits.agile(a)
+    assert gentle.units() == PlanningUnits() and gentle.checkpoint == "stage2"
+    assert sprint.units().length == 0.5 and sprint.units().agility == 4.0
+    # every regime's legs fit its length unit, and its pass speed is inside the generator's limits
+    for r in REGIMES.values():
+        assert r.leg[1] <= max_segment(r.length_unit)
+        u = r.units()
+        v = u.twist_to_planning(torch.tensor([0.0, 0, 0, r.pass_speed, 0, 0], dtype=torch.float64))
+        assert float(v[3]) <= Limits().bounds(0)[1]
+        cfg = WaypointsConfig(**{k: v for k, v in r.env_config().items() if k != "generator"})
+        assert cfg.length_unit == r.length_unit and cfg.max_bend == r.max_bend
+        course = r.course(4, seed=1)
+        check_twist_limits(course, Limits(), u)
+    with pytest.raises(ValueError, match="known: gentle, agile, sprint"):
+        regime("fast")
+
+
+@pytest.fixture(scope="module")
+def sprint_plan():
+    from se3gym.generator import Generator
+    from se3gym.paths import ASSETS
+
+    gen = Generator.load(ASSETS / "generator.pt").double().eval()
+    r = regime("sprint")
+    u = r.units()
+    W = u.metric(0.044, (3.3e-5, 3.6e-5, 5.9e-5))
+    return plan_course(r.course(4, seed=3), lambda bd, W_: gen.plan(bd, W_, refine=True, warn=False), W, u,
+                       pass_speed=r.pass_speed)
+
+
+def test_smoothed_reference_removes_the_jerk_steps_and_keeps_the_plan(sprint_plan):
+    raw, smooth = sprint_plan.reference(0.01), sprint_plan.reference(0.01, smooth=True)
+    assert smooth.t[0] == raw.t[0] and smooth.t[-1] == pytest.approx(raw.t[-1])
+    x = np.stack([np.interp(raw.t, smooth.t, smooth.x[:, i]) for i in range(3)], 1)
+    assert np.abs(x - raw.x).max() < 2e-3  # within 2 mm of the plan
+    np.testing.assert_allclose(smooth.x[-1], raw.x[-1], atol=1e-9)  # exact at the end
+
+
+    def step(ref):  # [m/s^3]: the largest change of jerk between samples that its snap does not explain
+        dt = np.diff(ref.t)[:, None]
+        return np.linalg.norm(np.diff(ref.x_dddot, axis=0) - 0.5 * (ref.x_ddddot[1:] + ref.x_ddddot[:-1]) * dt,
+                              axis=1).max()
+
+    assert step(raw) > 10.0  # where segments meet
+    assert step(smooth) < 0.02 * step(raw)
