@@ -58,8 +58,9 @@ def build_parser(p: argparse.ArgumentParser) -> None:
                    help="stage-2 config whose [data] draws the held-out problems and whose [quad] limits "
                         "count the violations (e.g. assets/configs/finetune_stage2_agile.toml; default: the "
                         "regime's: the gentle ranges and limits for 'agile', finetune_stage2_sprint.toml for 'sprint')")
-    e.add_argument("--waypoints", type=int, nargs="*", default=[2, 3, 4, 5, 6],
-                   help="one course per entry, with that many waypoints (default 2 3 4 5 6; none: no flights)")
+    e.add_argument("--waypoints", type=int, nargs="*", default=None,
+                   help="one course per entry, with that many waypoints, flown as in the gentle regime (default "
+                        "2 3 4 5 6 with --regime agile, none with sprint, whose flights are the sprint courses below)")
     e.add_argument("--agile-courses", type=int_range(0), default=50,
                    help="held-out courses of 2-6 waypoints flown at --agility (0: none)")
     e.add_argument("--agility", type=float, default=3.5, help="agility of the agile (or sprint) flights")
@@ -101,6 +102,8 @@ def run(args: argparse.Namespace) -> int:
         from se3gym.outputs import check_dir
 
         s1, s2, config, stem = EVAL_REGIMES[args.regime]
+        if args.waypoints is None:
+            args.waypoints = [2, 3, 4, 5, 6] if args.regime == "agile" else []
         args.stage1 = args.stage1 or str(ASSETS / s1)
         args.stage2 = args.stage2 or str(ASSETS / s2)
         if args.config is None and config is not None:

@@ -196,7 +196,7 @@ def _states(T, b, c, u, mass, inertia):
 
 def sample_quad_problems(n: int, params, cfg: QuadDataConfig | None = None, seed: int = 0,
                          dtype: torch.dtype = torch.float64, limits=None, gen_limits: Limits | None = None,
-                         max_rounds: int = 50) -> QuadProblems:
+                         max_rounds: int = 200) -> QuadProblems:
     """``n`` quadrotor-feasible problems (module docstring), phases in equal shares, seeded.
 
     Args:

@@ -54,8 +54,8 @@ def problem_metrics(gen: Generator, problems, limits: QuadLimits, units: Plannin
            "violation_rate_align": float((terms["align_deg"] > align_tol_deg).double().mean())}
     for k in LIMIT_TERMS:
         out[f"violation_rate_{k}"] = float((terms[k] > 0).double().mean())
-    # the end-rate term is a target, not a bound: the RMS step [rad/s] at the segments' ends
-    out["end_rate_mismatch_rms"] = float((terms["end_rate"].mean() ** 0.5) * limits.omega_max)
+    # the body-rate alignment is a target, not a bound: the RMS mismatch [rad/s]
+    out["rate_mismatch_rms"] = float((terms["align_rate"].mean() ** 0.5) * limits.omega_max)
     out["pose_error_mean"] = float(pose_error(plan.end_pose(gen.cfg.n_steps), bd.relative(), W).mean())
     out["energy_mean"] = float(plan.energy(W, gen.s).mean())
     out["T_mean"] = float(plan.T.mean())
@@ -209,15 +209,15 @@ def markdown(payload: dict) -> str:
 
     res = payload["results"]
     names = list(res)
-    keys = ["align_deg_mean", "align_deg_max", "violation_rate_align", "end_rate_mismatch_rms"] \
+    keys = ["align_deg_mean", "align_deg_max", "violation_rate_align", "rate_mismatch_rms"] \
         + [f"violation_rate_{k}" for k in LIMIT_TERMS] + ["pose_error_mean", "energy_mean", "T_mean"]
     regime, stem = payload.get("regime", "agile"), payload.get("stem", "finetune")
     title = "pretrained vs stage 1 vs stage 2" + ("" if regime == "agile" else f" ({regime} chain)")
     lines = [f"# Quadrotor fine-tuning: {title}", "",
              "Models: " + ", ".join(f"{n} `{Path(r['checkpoint']).name}`" for n, r in res.items()) + ".", "",
              f"Held-out quadrotor problems: {payload['n_problems']} (seed {payload['held_out_seed']}), raw network "
-             "plans. Alignment: angle between body z and the desired force m (a + g e3); end rate mismatch: RMS at the "
-             "segments' ends of the plan's body rates (x, y) minus those its translation's jerk asks for [rad/s]. Violation rate: share of "
+             "plans. Alignment: angle between body z and the desired force m (a + g e3); rate mismatch: RMS of the plan's "
+             "body rates (x, y) minus those its translation's jerk asks for [rad/s]. Violation rate: share of "
              "problems over the limit somewhere (alignment: mean angle over 2 deg). Pose error |log(gT^-1 g_hat_T)|_W^2 and energy J_3 in planning units.",
              "", _problems_line(payload), "", markdown_table(["metric"] + names, [[k] + [res[n]["problems"][k] for n in names] for k in keys])]
     if payload["waypoints"]:

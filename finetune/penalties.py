@@ -13,10 +13,11 @@ Magnus-4 integration (world attitude ``R = R0 R_rel(t)``):
 * angular rate ``|omega| <= omega_max``; tilt ``angle(R e3, e3) <= tilt_max`` (as
   ``e3 . R e3 >= cos tilt_max``); moments ``tau = J omega_dot + omega x J omega`` within
   ``|tau_i| <= moment_max_i`` per body axis;
-* body rates at the ends: the body rates a quadrotor flying the plan's translation needs follow from
+* body-rate alignment: the body rates a quadrotor flying the plan's translation needs follow from
   its jerk (flatness: ``omega_x = -m j_b,y / f``, ``omega_y = m j_b,x / f`` with the body jerk
   ``j_b = R^T j = a_b' + omega x a_b``, ``a_b' = v'' + omega' x v + omega x v'`` and ``f = F_b,z``);
-  ``c_end_rate = mean_{k in {0, M}} |omega_xy - omega_flat,xy|^2 / omega_max^2``. The plan's own
+  ``c_align_rate = mean_k |omega_xy - omega_flat,xy|^2 / omega_max^2`` (the rate form of the
+  alignment), and the same at the two ends only, ``c_end_rate`` (mean over k in {0, M}). The plan's own
   rates at the ends are its boundary twist's, which consecutive segments share; where each segment's
   translation asks for those rates too, segments meet without a step in the body rate the controller
   is asked for (the jerk, a free coefficient of each segment, would otherwise jump there: at 1.5 m/s
@@ -44,7 +45,7 @@ from quad_sim.model import GRAVITY
 from se3gym._checks import check_tensor
 from se3gym.trajectory import TwistPolynomial
 
-QUAD_TERMS = ("align", "rate", "tilt", "thrust", "moment", "rotor", "end_rate")
+QUAD_TERMS = ("align", "rate", "tilt", "thrust", "moment", "rotor", "align_rate", "end_rate")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -153,7 +154,7 @@ class QuadState:
     ``R`` world attitude (3, 3); ``omega``, ``omega_dot`` body rate [rad/s], [rad/s^2];
     ``a_world`` [m/s^2]; ``F_body`` desired force in body coordinates [N]; ``thrust`` ``|F|`` [N];
     ``moment`` [N m]; ``jerk_body`` the translation's jerk in body coordinates [m/s^3] (None: not
-    computed, the end-rate term is then 0).
+    computed, the body-rate terms are then 0).
     """
 
     R: Tensor
@@ -217,7 +218,8 @@ def quad_terms(st: QuadState, limits: QuadLimits) -> dict[str, Tensor]:
         "thrust": (_sq(st.thrust / limits.thrust_max - 1.0) + _sq((limits.thrust_min - st.thrust) / mg)).mean(-1),
         "moment": _sq(st.moment.abs() / m_max - 1.0).sum(-1).mean(-1),
         "rotor": _rotor_term(st, limits),
-        "end_rate": _end_rate_term(st, limits),
+        "align_rate": _rate_term(st, limits, ends=False),
+        "end_rate": _rate_term(st, limits, ends=True),
     }
 
 
@@ -236,10 +238,12 @@ def rate_mismatch(st: QuadState, limits: QuadLimits) -> Tensor:
     return (st.omega[..., :2] - flat_body_rates(st, limits)).norm(dim=-1)
 
 
-def _end_rate_term(st: QuadState, limits: QuadLimits) -> Tensor:
+def _rate_term(st: QuadState, limits: QuadLimits, ends: bool) -> Tensor:
     if st.jerk_body is None:
         return torch.zeros_like(st.thrust[..., 0])
-    d = st.omega[..., [0, -1], :2] - flat_body_rates(st, limits)[..., [0, -1], :]
+    d = st.omega[..., :2] - flat_body_rates(st, limits)
+    if ends:
+        d = d[..., [0, -1], :]
     return (d.square().sum(-1) / limits.omega_max**2).mean(-1)
 
 

@@ -3,7 +3,7 @@
 From stage 1's checkpoint, on the same quadrotor problems, the loss is stage 1's (the generator's
 augmented Lagrangian) plus
 
-    sum_{i in align, rate, tilt, thrust, moment, rotor, end_rate} mean(lambda_i c_i + rho_i / 2 c_i^2)
+    sum_{i in align, rate, tilt, thrust, moment, rotor, align_rate, end_rate} mean(lambda_i c_i + rho_i / 2 c_i^2)
     + w_anchor mean(anchor(plan, plan_stage1)) + w_duration mean(((T - T_stage1) / T_stage1)^2)
 
 with the quadrotor terms ``c_i`` of :mod:`finetune.penalties` (all ``>= 0``, so ``phi(c) = c`` as in

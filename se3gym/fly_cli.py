@@ -1,10 +1,11 @@
 """``se3gym fly``: plan a waypoint course with the generator and fly it in MuJoCo.
 
-By default: a seeded random course of 4 waypoints, planned segment by segment with the shipped
-quadrotor fine-tuned generator (``assets/generator_quad_stage2.pt``, stage 2 of ``finetune/``) plus
-exact-pose refinement, flown by the geometric SE(3)
-controller on the Crazyflie-class model, recorded to ``flight.rrd``; a summary table, and with
-``--json`` a last line of JSON.
+By default: a seeded random racing course of 6 waypoints in the sprint regime (agility 4 on the
+0.5 m planning unit, ``se3gym.envs.units.REGIMES``), planned segment by segment with the generator
+fine-tuned for that regime (``assets/generator_quad_sprint.pt``) plus exact-pose refinement, fitted
+with the Crazyflie's poly4d pieces and flown by the geometric SE(3) controller on the
+Crazyflie-class model, recorded to ``flight.rrd``; a summary table, and with ``--json`` a last line
+of JSON.
 """
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ REACH_TOLERANCE = 0.05
 #: Most waypoints of a random course (each is one planned and flown segment).
 MAX_WAYPOINTS = 64
 DEFAULT_WAYPOINTS = 6  # the main job's random course
-DEFAULT_REGIME = "agile"  # se3gym.envs.units.REGIMES
+DEFAULT_REGIME = "sprint"  # se3gym.envs.units.REGIMES: the main job flies a racing course above 1.5 m/s
 
 
 def add_course_args(p: argparse.ArgumentParser) -> None:
@@ -294,6 +295,8 @@ def plot_flight(log, goals: np.ndarray, path: Path, plan_poses=None, attitude_de
                     ax.plot(*np.stack([origin, origin + L * R[:, a]]).T, color=colors[a], lw=lw, alpha=alpha)
         ax.set_title("body frames: plan (thin) and flown (thick)", fontsize=9)
     ax.set_xlabel("x [m]"), ax.set_ylabel("y [m]"), ax.set_zlabel("z [m]")
+    pts = np.vstack([log.position, ref, goals[:, :3, 3]])
+    ax.set_box_aspect(np.maximum(np.ptp(pts, axis=0), 0.35 * np.ptp(pts, axis=0).max()))  # near-equal metres (a flat course keeps some height)
     ax.legend(loc="upper left", fontsize=8)
     ax2 = fig.add_subplot(1, 3 if with_att else 2, 2)
     ax2.plot(log.t, 1e3 * log.position_error_norm, color="tab:blue")

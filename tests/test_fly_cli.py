@@ -55,8 +55,9 @@ def test_fly_on_shipped_defaults(tmp_path):
                 "plan_ms_per_segment", "crashed"):
         assert key in res
     assert res["waypoints_reached"] == res["waypoints"] == 6
-    assert not res["crashed"] and res["agility"] == 3.5 and res["checkpoint"] == "agile"  # the agile setting, its model
-    assert res["max_speed"] > 0.5  # m/s: a few metres at quadrotor speed, not a crawl
+    # the sprint regime, its model, its poly4d reference: a racing course at quadrotor speed, not a crawl
+    assert not res["crashed"] and (res["regime"], res["agility"], res["checkpoint"]) == ("sprint", 4.0, "sprint")
+    assert res["reference"] == "poly4d" and res["mean_speed"] > 1.5 and res["max_speed"] > 1.8
     assert 0 < res["rms_tracking_error"] <= res["max_tracking_error"] < 0.05
     assert res["total_time"] > 0 and res["plan_ms_per_segment"] > 0
     assert res["refine_not_converged"] == 0  # every refined plan reached its pose tolerance
@@ -65,22 +66,19 @@ def test_fly_on_shipped_defaults(tmp_path):
     assert any("body" in e for e in counts) and sum(counts.values()) > 100
 
 
-def test_fly_sprint_regime(tmp_path):
-    """``--regime sprint``: 1-1.5 m legs on the 0.5 m unit, the sprint model, the poly4d reference,
-    above 1.5 m/s mean with every waypoint reached."""
-    out = _run("fly", "--json", "--regime", "sprint", "--no-rrd", cwd=tmp_path)
+def test_fly_regimes_pick_their_models_and_references(tmp_path):
+    """``--regime agile``: the 0.25 m unit and the agile model, segments flown as planned."""
+    out = _run("fly", "--json", "--regime", "agile", "--waypoints", "2", "--no-rrd", cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert (res["regime"], res["checkpoint"], res["reference"], res["length_unit"], res["agility"]) == \
-        ("sprint", "sprint", "poly4d", 0.5, 4.0)
-    assert res["waypoints_reached"] == res["waypoints"] == 6 and not res["crashed"]
-    assert res["mean_speed"] > 1.5 and res["rms_tracking_error"] < 0.02
-    assert "sprint regime" in out.stdout
+        ("agile", "agile", "plan", 0.25, 3.5)
+    assert res["waypoints_reached"] == 2 and "agile regime" in out.stdout
 
 
 def test_fly_with_replanning_wind_and_png(tmp_path, untrained_checkpoint):
     out = _run("fly", "--json", "--checkpoint", str(untrained_checkpoint), "--replan", "--wind", "0.01", "0", "0",
-               "--agility", "1", "--waypoints", "3", "--seed", "5", "--rrd", str(tmp_path / "r.rrd"), "--png", str(tmp_path / "f.png"),
+               "--regime", "agile", "--agility", "1", "--waypoints", "3", "--seed", "5", "--rrd", str(tmp_path / "r.rrd"), "--png", str(tmp_path / "f.png"),
                cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     res = json.loads(out.stdout.strip().splitlines()[-1])

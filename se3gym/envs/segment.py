@@ -26,7 +26,8 @@ __all__ = ["CHECKPOINTS", "Proposal", "feasibility", "propose", "resolve_generat
 
 #: Shipped generator checkpoints by name, under ``assets/``.
 CHECKPOINTS = {"pretrained": "generator.pt", "stage1": "generator_quad_stage1.pt", "stage2": "generator_quad_stage2.pt",
-               "agile": "generator_quad_agile.pt", "sprint": "generator_quad_sprint.pt"}
+               "agile": "generator_quad_agile.pt", "sprint": "generator_quad_sprint.pt",
+               "sprint_stage1": "generator_quad_sprint_stage1.pt"}
 
 
 def resolve_generator(spec):

@@ -9,7 +9,7 @@ from se3gym.cli import main
 
 
 def _fly(capsys, *extra):
-    assert main(["fly", "--waypoints", "3", "--seed", "1", "--no-rrd", "--json", *extra]) == 0
+    assert main(["fly", "--regime", "agile", "--waypoints", "3", "--seed", "1", "--no-rrd", "--json", *extra]) == 0
     return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
 
 

@@ -98,3 +98,19 @@ def test_smoothed_reference_removes_the_jerk_steps_and_keeps_the_plan(sprint_pla
 
     assert step(raw) > 10.0  # where segments meet
     assert step(smooth) < 0.02 * step(raw)
+
+
+def test_the_env_takes_a_regime():
+    import gymnasium
+
+    import se3gym  # noqa: F401 (registers the env)
+
+    cfg = regime("sprint").env_config()
+    env = gymnasium.make("SE3Waypoints-v0", physics="ideal", n_waypoints=2, **cfg)
+    obs, _ = env.reset(seed=4)
+    course = env.unwrapped.course
+    assert np.all((course.legs() >= 1.0 - 1e-9) & (course.legs() <= 1.5 + 1e-9))
+    assert _azimuth_turns(course).max() <= math.pi / 3 + 1e-9
+    _, _, _, _, info = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
+    assert np.isfinite(info["segment_time"]) and env.unwrapped.units.length == 0.5
+    env.close()

@@ -54,3 +54,23 @@ def test_sweep_table_and_plot(tmp_path):
     assert open(png, "rb").read(4) == b"\x89PNG"
     with pytest.raises(ValueError, match="n_courses"):
         fly_courses(None, 1.0, 0)
+
+
+def test_sprint_courses_fly_the_smoothed_reference_of_their_regime(shipped):
+    """regime="sprint": long racing legs on the 0.5 m unit, flown as their poly4d fit by default; the
+    figures are those of the smoothed flight of the same plan."""
+    from finetune.agile import AGILE_SEED
+    from se3gym.envs.synthesis import plan_course
+    from se3gym.envs.units import regime
+
+    r = fly_courses(shipped, 4.0, 2, regime="sprint")
+    assert r["regime"] == "sprint" and r["smooth"] is True and r["infeasible_plans"] == 0
+    raw = fly_courses(shipped, 4.0, 2, regime="sprint", smooth=False)
+    assert raw["smooth"] is False and raw["course_time_mean"] == pytest.approx(r["course_time_mean"])
+    reg = regime("sprint")
+    units, quad = reg.units(4.0), quad_sim.Quadrotor.crazyflie()
+    plan = plan_course(reg.course(2, seed=AGILE_SEED), lambda bd, W: shipped.plan(bd, W, refine=True, warn=False),
+                       units.metric(quad.params.mass, quad.params.inertia), units, pass_speed=reg.pass_speed_at(4.0))
+    log = quad_sim.fly(plan.reference(dt=0.01, smooth=True), quad, rng=np.random.default_rng(AGILE_SEED))
+    assert r["courses_detail"][0]["rms_tracking_error"] == pytest.approx(log.rms_position_error, rel=1e-9)
+    assert np.linalg.norm(np.diff(log.position, axis=0), axis=1).sum() > 1.0  # a leg of 1-1.5 m

@@ -47,7 +47,8 @@ def test_flat_body_rates_match_flat_to_state(dtype):
                    jerk_body=(R.transpose(-1, -2) @ t(j)[..., None])[..., 0])
     tol = dict(rtol=1e-4, atol=1e-5) if dtype == torch.float32 else dict(rtol=1e-10, atol=1e-12)
     torch.testing.assert_close(flat_body_rates(st, limits()), t(fs.omega)[..., :2], **tol)
-    assert float(quad_terms(st, limits())["end_rate"]) < (1e-8 if dtype == torch.float32 else 1e-20)
+    for term in ("align_rate", "end_rate"):
+        assert float(quad_terms(st, limits())[term]) < (1e-8 if dtype == torch.float32 else 1e-20)
 
 
 def test_world_acceleration_matches_reference_from_twist():
@@ -120,6 +121,7 @@ CASES = [
     # 15 m/s^2 up: each rotor at m (g + 15) / 4, below 0.9 of its maximum, above 0.5 of it
     ("rotor", (_vertical(lambda t: 15.0 * t), None, {}), (_vertical(lambda t: 15.0 * t), None, {"rotor_margin": 0.5})),
     # rolling in place: no jerk asks for that rate
+    ("align_rate", (_spin(2.0), None, {}), (_roll, None, {})),
     ("end_rate", (_spin(2.0), None, {}), (_roll, None, {})),
 ]
 

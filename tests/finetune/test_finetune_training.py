@@ -174,6 +174,19 @@ def test_cli_stage1_stage2_eval(init, tmp_path, capsys):
     assert (tmp_path / "res" / "finetune.md").read_text().startswith("# Quadrotor fine-tuning")
     (tmp_path / "bad.toml").write_text("[nope]\n")
     assert main(["finetune", "stage1", "--config", str(tmp_path / "bad.toml")]) == 2
+    # --regime sprint: the sprint config's problems, sprint courses, results under their own name;
+    # --extra adds a model beside them
+    capsys.readouterr()
+    assert main(["finetune", "eval", "--regime", "sprint", "--pretrained", init, "--stage1", str(s1), "--stage2", str(s2),
+                 "--extra", f"other={s1}", "--problems", "6", "--agile-courses", "2", "--agility", "4",
+                 "--sweep", "none", "--out-dir", str(tmp_path / "sp")]) == 0
+    sp = json.loads((tmp_path / "sp" / "finetune_sprint.json").read_text())
+    assert set(sp["results"]) == {"pretrained", "stage1", "stage2", "other"} and sp["waypoints"] == []
+    assert sp["agile"]["regime"] == "sprint" and sp["agile"]["results"]["stage2"]["smooth"] is True
+    assert sp["data"]["length_unit"] == 0.5
+    md = (tmp_path / "sp" / "finetune_sprint.md").read_text()
+    assert "(sprint chain)" in md and "## Sprint flights (agility 4" in md and "legs 1-1.5 m" in md
+    assert main(["finetune", "eval", "--extra", "bad", "--out-dir", str(tmp_path / "x")]) == 2
 
 
 def test_shipped_configs_parse():
@@ -204,11 +217,11 @@ def test_sprint_configs_and_the_shipped_chains_terms():
     for name in ("finetune_stage2_sprint.toml", "finetune_stage2_sprint_tighten.toml"):
         c = load_stage2(cfgs / name)
         assert c.data == s1.data
-        assert c.quad.lambda0["rotor"] > 0 and c.quad.lambda0["end_rate"] > 0 and c.quad.w_duration > 0
+        assert c.quad.lambda0["rotor"] > 0 and c.quad.lambda0["align_rate"] > 0 and c.quad.w_duration > 0
         assert c.finetune.export.startswith("runs/")
     for name in ("finetune_stage2.toml", "finetune_stage2_tighten.toml", "finetune_stage2_agile.toml",
                  "finetune_stage2_agile_tighten.toml", "finetune_stage2_agile_pose.toml"):
         q = load_stage2(cfgs / name).quad
-        for term in ("rotor", "end_rate"):
+        for term in ("rotor", "align_rate", "end_rate"):
             assert q.lambda0[term] == q.rho[term] == q.eta[term] == 0.0, (name, term)
         assert q.w_duration == 0.0

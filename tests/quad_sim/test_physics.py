@@ -190,7 +190,7 @@ def test_integral_action_and_drag_feed_forward_pay_under_realistic():
 def test_fly_command_takes_a_physics_preset(tmp_path, capsys):
     from se3gym.cli import main
 
-    assert main(["fly", "--physics", "windy", "--waypoints", "2", "--no-rrd", "--json"]) == 0
+    assert main(["fly", "--regime", "agile", "--physics", "windy", "--waypoints", "2", "--no-rrd", "--json"]) == 0
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert res["physics"] == "windy" and res["waypoints_reached"] == 2 and res["rms_tracking_error"] > 1e-3
     with pytest.raises(SystemExit):

@@ -86,7 +86,7 @@ def test_export_command_writes_a_flyable_csv(tmp_path, capsys):
 
     out = tmp_path / "traj.csv"
     # the gentle regime: there the piecewise export flies the plan to 0.1 mm (at agility 3.5 to ~1 mm)
-    assert main(["export", "--agility", "1", "--waypoints", "2", "--seed", "3", "--fly", "--json", "--out", str(out)]) == 0
+    assert main(["export", "--regime", "agile", "--agility", "1", "--waypoints", "2", "--seed", "3", "--fly", "--json", "--out", str(out)]) == 0
     text = capsys.readouterr().out
     res = json.loads(text.strip().splitlines()[-1])
     assert f"wrote {out}" in text and Path(res["csv"]) == out
@@ -94,7 +94,7 @@ def test_export_command_writes_a_flyable_csv(tmp_path, capsys):
     assert res["snap_jump_max"] <= 1e-6 and res["pieces"] == Poly4D.from_csv(out).n_pieces
     assert not res["export_crashed"]
     assert abs(res["export_rms_tracking_error"] - res["plan_rms_tracking_error"]) <= 1e-4
-    assert main(["export", "--waypoints", "1", "--source", "flown", "--json", "--out", str(tmp_path / "f.csv")]) == 0
+    assert main(["export", "--regime", "agile", "--waypoints", "1", "--source", "flown", "--json", "--out", str(tmp_path / "f.csv")]) == 0
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert res["source"] == "flown" and res["position_error_max"] <= 1e-3
     assert main(["export", "--max-piece", "0", "--out", str(tmp_path / "x.csv")]) == 2
