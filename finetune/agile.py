@@ -1,8 +1,10 @@
 """Flown evaluation at an agility setting, and the speed sweep (issue 19, item 3).
 
 :func:`fly_courses` plans ``n`` held-out random courses of 2-6 waypoints with a generator at an
-agility (``PlanningUnits.agile``: planning speeds x agility, durations / agility), as ``se3gym fly``
-does (exact-pose refinement, pass-through speed 0.15 m/s x agility), and flies them all at once in
+agility on a flight regime's courses (``se3gym.envs.units.REGIMES``: its planning length unit, legs,
+bends and pass-through speed scaled to the agility; speeds x agility, durations / agility), as
+``se3gym fly --regime`` does (exact-pose refinement; the regime's reference, the plan or its poly4d
+fit), and flies them all at once in
 a :class:`quad_sim.BatchSimulator` under a physics preset (each course its own seeded generator).
 Per model it reports what a user who planned an SE(3) motion gets: crash rate, tracking RMS and
 max, rotor saturation share, the plan's thrust-axis misalignment (angle between the planned body z
@@ -87,7 +89,7 @@ def fly_courses(gen, agility: float, n_courses: int = 50, *, physics: str = "ide
             fs = flat_to_state(ref.x_ddot, ref.x_dddot, ref.x_ddddot, ref.yaw, ref.yaw_dot, ref.yaw_ddot, p.mass,
                                p.inertia)
         R_plan = g_plan[:, :3, :3]
-        if len(R_plan) != len(ref):  # (the two grids are the same by construction)
+        if len(R_plan) != len(ref):  # (the same grid for the plan's reference; the poly4d fit's differs)
             j = np.clip(np.searchsorted(t_plan, ref.t - ref.t[0]), 0, len(R_plan) - 1)
             R_plan = R_plan[j]
         align = np.degrees(_angle_between(R_plan[:, :, 2], fs.force))

@@ -59,19 +59,21 @@ def build_parser(p: argparse.ArgumentParser) -> None:
                         "count the violations (e.g. assets/configs/finetune_stage2_agile.toml; default: the "
                         "regime's: the gentle ranges and limits for 'agile', finetune_stage2_sprint.toml for 'sprint')")
     e.add_argument("--waypoints", type=int, nargs="*", default=None,
-                   help="one course per entry, with that many waypoints, flown as in the gentle regime (default "
-                        "2 3 4 5 6 with --regime agile, none with sprint, whose flights are the sprint courses below)")
+                   help="one course per entry, with that many waypoints (0.35-0.6 m legs, 0.15 m/s through them, in "
+                        "the config's planning units; default 2 3 4 5 6 with --regime agile, none with sprint, whose "
+                        "flights are its sprint courses)")
     e.add_argument("--agile-courses", type=int_range(0), default=50,
                    help="held-out courses of 2-6 waypoints flown at --agility (0: none)")
-    e.add_argument("--agility", type=float, default=3.5, help="agility of the agile (or sprint) flights")
+    e.add_argument("--agility", type=float, default=None,
+                   help="agility of the agile (or sprint) flights (default: the regime's, 3.5 or 4)")
     e.add_argument("--sweep", default="1,2,3,3.5,4,5,6",
                    help="agility settings of the speed sweep, comma-separated ('none': no sweep)")
     e.add_argument("--sweep-courses", type=int_range(1), default=50, help="courses per model and sweep point")
     e.add_argument("--physics", choices=("ideal", "realistic", "windy"), default="ideal",
                    help="physics preset of the agile flights and the sweep")
-    e.add_argument("--out-dir", default="runs/finetune_eval", help="where finetune.{md,json} and finetune_sweep.png go")
+    e.add_argument("--out-dir", default="runs/finetune_eval", help="where STEM.{md,json} and STEM_sweep.png go (STEM: finetune, or finetune_sprint with --regime sprint)")
     e.add_argument("--json", action="store_true", help="print the payload as a last line of JSON")
-    e.add_argument("--force", action="store_true", help="replace finetune.{md,json} in docs/results/")
+    e.add_argument("--force", action="store_true", help="replace the results (finetune.* or finetune_sprint.*) in docs/results/")
 
 
 #: ``finetune eval --regime``: (stage 1, stage 2, config or None, results stem) by regime.
@@ -101,7 +103,12 @@ def run(args: argparse.Namespace) -> int:
         from finetune.evaluate import evaluate_checkpoints
         from se3gym.outputs import check_dir
 
+        from se3gym.envs.units import regime
+        from se3gym.paths import resolve
+
         s1, s2, config, stem = EVAL_REGIMES[args.regime]
+        if args.agility is None:
+            args.agility = regime(args.regime).agility
         if args.waypoints is None:
             args.waypoints = [2, 3, 4, 5, 6] if args.regime == "agile" else []
         args.stage1 = args.stage1 or str(ASSETS / s1)
@@ -111,11 +118,13 @@ def run(args: argparse.Namespace) -> int:
         sweep = [] if args.sweep.strip().lower() == "none" else [float(a) for a in args.sweep.split(",") if a.strip()]
         if any(not (math.isfinite(a) and a > 0) for a in sweep + [args.agility]):
             raise ValueError(f"agility settings must be finite numbers > 0, got --agility {args.agility}, --sweep {args.sweep}")
-        extra = {}
+        extra, reserved = {}, ("pretrained", "stage1", "stage2", "stage2 (realistic)")
         for item in args.extra:
             name, sep, path = item.partition("=")
-            if not sep or not name or not path or name in ("pretrained", "stage1", "stage2"):
-                raise ValueError(f"--extra must be NAME=PATH with a new name, got {item!r}")
+            if not sep or not name or not path or name in reserved or name in extra:
+                raise ValueError(f"--extra must be NAME=PATH with a name not yet used (taken: {', '.join(reserved)}"
+                                 f"{', ' if extra else ''}{', '.join(extra)}), got {item!r}")
+            path = str(resolve(path))
             if not Path(path).is_file():
                 raise FileNotFoundError(f"--extra {name}: checkpoint not found: {path}")
             extra[name] = path

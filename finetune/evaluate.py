@@ -13,7 +13,7 @@ Two parts, both measured, nothing assumed:
    planning units) and flown in ``quad_sim.fly``: tracking RMS [m], crash rate, thrust-saturation
    share.
 
-Results go to ``OUT_DIR/finetune.{md,json}`` when ``out_dir`` is given (``se3gym.bench.common.write_results``).
+Results go to ``OUT_DIR/STEM.{md,json}`` (``finetune``, or ``finetune_sprint`` for the sprint chain) when ``out_dir`` is given (``se3gym.bench.common.write_results``).
 """
 from __future__ import annotations
 
@@ -253,7 +253,7 @@ def markdown(payload: dict) -> str:
         from finetune.agile import sweep_markdown
 
         lines += ["", f"## Speed sweep (`{sw['physics']}` physics, {sw['courses']} courses per point)", "",
-                  "The same measures against the agility setting, from the gentle regime (1) to where the models "
+                  "The same measures against the agility setting, from agility 1 to where the models "
                   f"break; `{stem}_sweep.png` plots them.", "", sweep_markdown(sw["results"]), "",
                   f"![speed sweep]({stem}_sweep.png)"]
     return "\n".join(lines)

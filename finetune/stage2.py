@@ -28,8 +28,13 @@ from se3gym.generator.losses import LossConfig, Multipliers
 from se3gym.generator.model import Generator
 
 
-def _per_term(value: float) -> dict:
-    return {k: value for k in QUAD_TERMS}
+#: The terms added after the first shipped chains: off (0) unless a config sets them, so a config
+#: written before them still trains what it did.
+LATER_TERMS = ("rotor", "align_rate", "end_rate")
+
+
+def _per_term(value: float, later: float = 0.0) -> dict:
+    return {k: (later if k in LATER_TERMS else value) for k in QUAD_TERMS}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -49,7 +54,8 @@ class QuadPenaltyConfig:
             reference's duration): holds the durations where the anchor's weak duration part lets the
             penalties buy feasibility with slower plans (0: off).
         anchor: checkpoint of the frozen reference (stage 1); "" uses the stage's ``init``.
-        lambda0, rho, eta, lambda_max: dicts over ``QUAD_TERMS``.
+        lambda0, rho, eta, lambda_max: dicts over ``QUAD_TERMS`` (the :data:`LATER_TERMS` default to 0,
+            off; a config may give a part of a dict, the rest keeps the defaults).
     """
 
     omega_max: float = 3.0
@@ -66,7 +72,7 @@ class QuadPenaltyConfig:
     lambda0: dict = field(default_factory=lambda: _per_term(100.0))
     rho: dict = field(default_factory=lambda: _per_term(100.0))
     eta: dict = field(default_factory=lambda: _per_term(10.0))
-    lambda_max: dict = field(default_factory=lambda: _per_term(1.0e4))
+    lambda_max: dict = field(default_factory=lambda: _per_term(1.0e4, later=1.0e4))
 
     def __post_init__(self) -> None:
         for name in ("lambda0", "rho", "eta", "lambda_max"):
@@ -74,6 +80,8 @@ class QuadPenaltyConfig:
             if set(d) != set(QUAD_TERMS) or not all(math.isfinite(float(v)) and float(v) >= 0 for v in d.values()):
                 raise ValueError(f"{name} must map each of {QUAD_TERMS} to a finite number >= 0, got {getattr(self, name)!r}")
             object.__setattr__(self, name, {k: float(v) for k, v in d.items()})
+        if not (math.isfinite(self.rotor_margin) and 0 < self.rotor_margin <= 1):
+            raise ValueError(f"rotor_margin must be a fraction in (0, 1] of a rotor's largest thrust, got {self.rotor_margin!r}")
         for name in ("w_anchor", "w_duration"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):

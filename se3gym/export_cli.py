@@ -24,8 +24,9 @@ def build_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("runs/export/trajectory.csv"), help="CSV to write")
     p.add_argument("--source", choices=("plan", "flown"), default="plan",
                    help="fit the plan's flat outputs, or the flight of the plan in quad_sim")
-    p.add_argument("--max-piece", type=float, default=0.5,
-                   help="longest polynomial piece [s]; every planned segment is split into equal pieces")
+    p.add_argument("--max-piece", type=float, default=0.25,
+                   help="longest polynomial piece [s]; every planned segment is split into equal pieces (the "
+                        "default is the piece length se3gym fly --reference poly4d flies)")
     p.add_argument("--fly", action="store_true", help="also fly the written pieces and compare the tracking")
     p.add_argument("--json", action="store_true", help="print a last line of JSON")
     p.add_argument("--force", action="store_true", help="replace a file under assets/ or docs/results/")

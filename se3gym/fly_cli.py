@@ -22,7 +22,8 @@ REACH_TOLERANCE = 0.05
 #: Most waypoints of a random course (each is one planned and flown segment).
 MAX_WAYPOINTS = 64
 DEFAULT_WAYPOINTS = 6  # the main job's random course
-DEFAULT_REGIME = "sprint"  # se3gym.envs.units.REGIMES: the main job flies a racing course above 1.5 m/s
+DEFAULT_REGIME = "sprint"  # se3gym.envs.units.REGIMES: the main job flies a racing course at ~1.5 m/s
+REGIME_NAMES = ("gentle", "agile", "sprint")  # REGIMES' keys (a test keeps them equal; parsing loads no torch)
 
 
 def add_course_args(p: argparse.ArgumentParser) -> None:
@@ -34,15 +35,17 @@ def add_course_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--waypoints", type=int_range(1, MAX_WAYPOINTS), default=DEFAULT_WAYPOINTS,
                    help=f"waypoints of the random course, 1..{MAX_WAYPOINTS}")
     p.add_argument("--seed", type=int_range(0), default=0, help="seed of the random course and replanning")
-    p.add_argument("--regime", choices=("gentle", "agile", "sprint"), default=DEFAULT_REGIME,
-                   help="flight regime (se3gym.envs.units.REGIMES): its planning units, random-course legs, pass "
+    p.add_argument("--regime", choices=REGIME_NAMES, default=None,
+                   help=f"flight regime (se3gym.envs.units.REGIMES; default {DEFAULT_REGIME}, or agile when --agility "
+                        "is given, as before regimes existed): its planning units, random-course legs, pass "
                         "speed and fine-tuned model. gentle: agility 1, 0.25 m unit, legs 0.35-0.6 m (<= 0.5 m/s); "
                         "agile: the same courses at agility 3.5 (<= 1.75 m/s, 12 m/s^2); sprint: racing courses (legs "
-                        "1-1.5 m turning <= 60 deg, 1.6 m/s through the waypoints) at agility 4 on the 0.5 m unit "
-                        "(<= 4 m/s, 32 m/s^2 in the planning limits), flown as their poly4d fit")
+                        "1-1.5 m whose horizontal direction turns <= 60 deg, 1.6 m/s through the waypoints) at agility 4 "
+                        "on the 0.5 m unit (<= 4 m/s, 32 m/s^2 in the planning limits), flown as their poly4d fit")
     p.add_argument("--checkpoint", default="auto",
                    help="generator checkpoint: 'auto' (default: the regime's fine-tuned model; with the 0.25 m unit "
                         "'agile' at --agility >= 2, else 'stage2'), 'sprint' (assets/generator_quad_sprint.pt), "
+                        "'sprint_stage1', "
                         "'agile' (fine-tuned at agility 3.5, assets/generator_quad_agile.pt), 'stage2' (fine-tuned "
                         "in the gentle regime, assets/generator_quad_stage2.pt), 'stage1', 'pretrained' "
                         "(assets/generator.pt) or a path")
@@ -78,7 +81,7 @@ def build_parser(p: argparse.ArgumentParser) -> None:
 AGILE_FROM = 2.0  # --checkpoint auto flies the agile fine-tuned model from this agility on (0.25 m unit)
 
 
-def checkpoint_name(name: str, agility: float, regime_name: str = "agile") -> str:
+def checkpoint_name(name: str, agility: float, regime_name: str = DEFAULT_REGIME) -> str:
     """``--checkpoint``'s model: ``auto`` is the regime's fine-tuned model; with the 0.25 m length unit
     (gentle and agile regimes) ``agile`` at ``agility >= AGILE_FROM``, else ``stage2`` (each fine-tuned
     for its setting: the network does not see the agility)."""
@@ -126,6 +129,8 @@ def plan_from_args(args: argparse.Namespace):
 
     if args.replan is not None and not 0.0 < args.replan < 1.0:
         raise ValueError(f"--replan must be a fraction in (0, 1), got {args.replan}")
+    if args.regime is None:  # --agility alone keeps its meaning from before the regimes: the 0.25 m unit
+        args.regime = "agile" if args.agility is not None else DEFAULT_REGIME
     r = regime(args.regime)
     if args.agility is None:
         args.agility = r.agility

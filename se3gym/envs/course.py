@@ -185,8 +185,9 @@ def check_legs(course: "Course", length_unit: float = QUAD_LENGTH_UNIT) -> None:
     far = np.nonzero(legs > limit + 1e-9)[0]
     if far.size:
         i = int(far[0])
-        hint = (f"; or plan with the {SPRINT_LENGTH_UNIT} m length unit (se3gym fly --regime sprint) for legs up to "
-                f"{max_segment(SPRINT_LENGTH_UNIT)} m" if length_unit < SPRINT_LENGTH_UNIT and legs[i] <= MAX_LEG else "")
+        hint = (f"; or plan with the {SPRINT_LENGTH_UNIT} m length unit (length_unit={SPRINT_LENGTH_UNIT}, e.g. "
+                f"se3gym fly --regime sprint) for legs up to {max_segment(SPRINT_LENGTH_UNIT)} m"
+                if length_unit < SPRINT_LENGTH_UNIT and legs[i] <= MAX_LEG else "")
         raise ValueError(f"waypoint {i + 1} is unreachable in one segment: {legs[i]:.3f} m from the previous point, "
                          f"more than {limit:g} m ({SEGMENT_UNITS:g} planning lengths of {length_unit:g} m); add "
                          f"intermediate waypoints{hint}")

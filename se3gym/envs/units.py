@@ -189,7 +189,8 @@ class Regime:
         pass_speed: speed through intermediate waypoints [m/s] at ``agility`` (it scales with the agility:
             :meth:`pass_speed_at`).
         checkpoint: the shipped generator fine-tuned for it (``se3gym.envs.segment.CHECKPOINTS``).
-        max_bend: largest turn of a random course's direction from leg to leg [rad] (None: any,
+        max_bend: largest turn of a random course's azimuth (horizontal direction) from leg to leg
+            [rad]; elevation changes come on top (None: any azimuth,
             reversals included; ``se3gym.envs.course.random_course``).
         smooth: fly a course's poly4d fit (``CoursePlan.reference(smooth=True)``), as the vehicle
             would fly an upload, instead of the segments as planned: at the sprint regime's speeds the
@@ -226,8 +227,8 @@ class Regime:
 
 
 #: The shipped flight regimes. ``gentle``: today's first regime (<= 0.5 m/s, 1 m/s^2); ``agile``: the
-#: same courses 3.5x faster; ``sprint``: racing courses (legs of 1-1.5 m turning by at most 60 deg
-#: from leg to leg, 1.6 m/s through the waypoints) at agility 4 with a 0.5 m length unit.
+#: same courses 3.5x faster; ``sprint``: racing courses (legs of 1-1.5 m whose azimuth turns by at most
+#: 60 deg from leg to leg, 1.6 m/s through the waypoints) at agility 4 with a 0.5 m length unit.
 REGIMES = {
     "gentle": Regime(name="gentle", agility=1.0, length_unit=QUAD_LENGTH_UNIT, leg=(0.35, 0.6), pass_speed=0.15,
                      checkpoint="stage2"),

@@ -47,8 +47,8 @@ class WaypointsConfig:
         n_waypoints: waypoints K of a random course [-].
         start: start position [m] (the vehicle starts hovering there, heading 0).
         leg: length range of a random course's legs [m]; altitude: its altitude range [m];
-            max_turn: largest heading change per leg [rad]; max_bend: largest change of direction from
-            leg to leg [rad] (None: any, reversals included; ``random_course``).
+            max_turn: largest heading change per leg [rad]; max_bend: largest change of azimuth (horizontal
+            direction) from leg to leg [rad] (None: any, reversals included; ``random_course``).
         pass_speed: speed through intermediate waypoints without given twists [m/s].
         length_unit: planning length unit [m] (``se3gym.envs.units``).
         agility: planning time unit 1 / agility [1/s]: speeds x agility, accelerations x agility^2,

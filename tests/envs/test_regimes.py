@@ -114,3 +114,23 @@ def test_the_env_takes_a_regime():
     _, _, _, _, info = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
     assert np.isfinite(info["segment_time"]) and env.unwrapped.units.length == 0.5
     env.close()
+
+
+def test_cli_names_and_defaults_follow_the_regimes(capsys):
+    import json
+
+    from se3gym.cli import main
+    from se3gym.envs.synthesis import SMOOTH_PIECE
+    from se3gym.export_cli import build_parser as export_parser
+    from se3gym.fly_cli import DEFAULT_REGIME, REGIME_NAMES
+
+    assert REGIME_NAMES == tuple(REGIMES) and DEFAULT_REGIME in REGIMES
+    import argparse
+
+    p = argparse.ArgumentParser()
+    export_parser(p)
+    assert p.parse_args([]).max_piece == SMOOTH_PIECE  # an export is the upload `fly --reference poly4d` flies
+    # --agility alone keeps the meaning it had before the regimes: the agile regime's courses
+    assert main(["fly", "--agility", "1", "--waypoints", "1", "--no-rrd", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert (res["regime"], res["length_unit"], res["checkpoint"], res["reference"]) == ("agile", 0.25, "stage2", "plan")

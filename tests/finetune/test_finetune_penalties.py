@@ -51,6 +51,22 @@ def test_flat_body_rates_match_flat_to_state(dtype):
         assert float(quad_terms(st, limits())[term]) < (1e-8 if dtype == torch.float32 else 1e-20)
 
 
+def test_body_jerk_is_the_derivative_of_the_world_acceleration():
+    """``R jerk_body`` against central differences of ``a_world`` along a rotating, accelerating plan."""
+    from se3gym.trajectory import TwistPolynomial
+
+    base = poly_from_samples(lambda t: torch.stack([0.4 * torch.sin(2 * t), 0.3 * t, -0.2 + 0.1 * t * t,
+                                                    1.0 + 0 * t, 0.5 * torch.cos(t), 0.3 * t], -1), 2.0)
+    lim = limits()
+    n = 2000
+    st = quad_state(base, torch.eye(3, dtype=torch.float64), lim, points=n)
+    dt = 2.0 / n
+    jerk_fd = (st.a_world[2:] - st.a_world[:-2]) / (2 * dt)
+    jerk = (st.R @ st.jerk_body[..., None])[..., 0][1:-1]
+    torch.testing.assert_close(jerk, jerk_fd, rtol=1e-4, atol=1e-4 * float(jerk.abs().max()))
+    assert isinstance(base, TwistPolynomial)
+
+
 def test_world_acceleration_matches_reference_from_twist():
     T = 2.0
     poly = poly_from_samples(lambda t: torch.stack([0.3 * torch.sin(t), 0.2 * t, 0.1 * t * t, 0.4 + 0 * t,

@@ -203,6 +203,19 @@ def test_shipped_configs_parse():
     assert c2.quad.lambda0["align"] > c2.quad.lambda0["rate"]
 
 
+def test_later_terms_are_off_unless_a_config_sets_them(tmp_path):
+    """A stage-2 config written before the rotor and body-rate terms existed trains what it did."""
+    from finetune.stage2 import LATER_TERMS, load_stage2
+
+    (tmp_path / "old.toml").write_text("[quad]\nlambda0 = { align = 50.0 }\n")
+    q = load_stage2(tmp_path / "old.toml").quad
+    for term in LATER_TERMS:
+        assert q.lambda0[term] == q.rho[term] == q.eta[term] == 0.0, term
+    assert q.lambda0["align"] == 50.0 and q.lambda0["rate"] == 100.0 and QuadPenaltyConfig().lambda0["rotor"] == 0.0
+    with pytest.raises(ValueError, match="rotor_margin"):
+        QuadPenaltyConfig(rotor_margin=0.0)
+
+
 def test_sprint_configs_and_the_shipped_chains_terms():
     """The sprint chain (0.5 m unit) turns the rotor and body-rate terms on and holds the durations;
     the configs of the models shipped before those terms existed keep them off, so they still make
