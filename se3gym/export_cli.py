@@ -32,8 +32,9 @@ def build_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="replace a file under assets/ or docs/results/")
 
 
-def source_samples(plan, source: str, quad):
-    """(t from 0, values (N, 4), velocity (N, 4), acceleration (N, 4) or None) of x, y, z, yaw."""
+def source_samples(plan, source: str, quad, smooth: bool = False):
+    """(t from 0, values (N, 4), velocity (N, 4), acceleration (N, 4) or None) of x, y, z, yaw; the
+    flown source flies the plan as ``se3gym fly`` does (``smooth``: its poly4d fit)."""
     import quad_sim
 
     ref = plan.reference(dt=0.01)
@@ -42,7 +43,7 @@ def source_samples(plan, source: str, quad):
         yaw = np.unwrap(ref.yaw)
         return (t, np.column_stack([ref.x, yaw]), np.column_stack([ref.x_dot, ref.yaw_dot]),
                 np.column_stack([ref.x_ddot, ref.yaw_ddot]))
-    log = quad_sim.fly(ref, quad)
+    log = quad_sim.fly(plan.reference(dt=0.01, smooth=smooth) if smooth else ref, quad)
     if log.crashed:
         raise ValueError(f"the flight crashed ({log.crash_reason}); export --source plan instead")
     t = log.t - log.t[0]
@@ -63,8 +64,11 @@ def run(args: argparse.Namespace) -> int:
     if not (np.isfinite(args.max_piece) and 0.05 <= args.max_piece <= 10.0):
         raise ValueError(f"--max-piece must be a duration in [0.05, 10] s, got {args.max_piece}")
     torch.set_num_threads(1)
+    from se3gym.envs.units import regime
+
     course, plan, quad, _, _ = plan_from_args(args)
-    t, values, vel, acc = source_samples(plan, args.source, quad)
+    smooth = regime(args.regime).smooth  # how se3gym fly flies this regime's plans
+    t, values, vel, acc = source_samples(plan, args.source, quad, smooth)
     durations = [float(s.poly.T) for s in plan.segments]
     if args.source == "flown":  # the flight's clock: the same segments, ending where the log ends
         durations[-1] = max(durations[-1] - (sum(durations) - float(t[-1])), 1e-3)
@@ -78,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
                "acceleration_error_max": float(err[2][:3].max()) if 2 in err else None,
                "snap_jump_max": pieces.max_joint_jump(4), "waypoints": course.K, "checkpoint": args.checkpoint}
     if args.fly:
-        plan_log = quad_sim.fly(plan.reference(dt=0.01), quad)
+        plan_log = quad_sim.fly(plan.reference(dt=0.01, smooth=smooth), quad)  # as se3gym fly flies it
         export_log = quad_sim.fly(pieces.reference(0.01), quad)
         summary.update(plan_rms_tracking_error=float(plan_log.rms_position_error),
                        export_rms_tracking_error=float(export_log.rms_position_error),
