@@ -76,11 +76,11 @@ def build_parser(p: argparse.ArgumentParser) -> None:
     e.add_argument("--force", action="store_true", help="replace the results (finetune.* or finetune_sprint.*) in docs/results/")
 
 
-#: ``finetune eval --regime``: (stage 1, stage 2, config or None, results stem) by regime.
+#: ``finetune eval --regime``: (stage 1, stage 2 as ``se3gym.envs.segment.CHECKPOINTS`` names, config or
+#: None, results stem) by regime.
 EVAL_REGIMES = {
-    "agile": ("generator_quad_stage1.pt", "generator_quad_stage2.pt", None, "finetune"),
-    "sprint": ("generator_quad_sprint_stage1.pt", "generator_quad_sprint.pt", "finetune_stage2_sprint.toml",
-               "finetune_sprint"),
+    "agile": ("stage1", "stage2", None, "finetune"),
+    "sprint": ("sprint_stage1", "sprint", "finetune_stage2_sprint.toml", "finetune_sprint"),
 }
 
 
@@ -103,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
         from finetune.evaluate import evaluate_checkpoints
         from se3gym.outputs import check_dir
 
+        from se3gym.envs.segment import CHECKPOINTS
         from se3gym.envs.units import regime
         from se3gym.paths import resolve
 
@@ -111,8 +112,8 @@ def run(args: argparse.Namespace) -> int:
             args.agility = regime(args.regime).agility
         if args.waypoints is None:
             args.waypoints = [2, 3, 4, 5, 6] if args.regime == "agile" else []
-        args.stage1 = args.stage1 or str(ASSETS / s1)
-        args.stage2 = args.stage2 or str(ASSETS / s2)
+        args.stage1 = args.stage1 or str(ASSETS / CHECKPOINTS[s1])
+        args.stage2 = args.stage2 or str(ASSETS / CHECKPOINTS[s2])
         if args.config is None and config is not None:
             args.config = str(ASSETS / "configs" / config)
         sweep = [] if args.sweep.strip().lower() == "none" else [float(a) for a in args.sweep.split(",") if a.strip()]

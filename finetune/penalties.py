@@ -232,12 +232,6 @@ def flat_body_rates(st: QuadState, limits: QuadLimits) -> Tensor:
     return torch.stack((-limits.mass * j[..., 1] / f, limits.mass * j[..., 0] / f), -1)
 
 
-def rate_mismatch(st: QuadState, limits: QuadLimits) -> Tensor:
-    """(..., M+1) ``|omega_xy - omega_flat,xy|`` [rad/s]: the plan's body rates against those its
-    translation asks for (:func:`flat_body_rates`)."""
-    return (st.omega[..., :2] - flat_body_rates(st, limits)).norm(dim=-1)
-
-
 def _rate_term(st: QuadState, limits: QuadLimits, ends: bool) -> Tensor:
     if st.jerk_body is None:
         return torch.zeros_like(st.thrust[..., 0])

@@ -90,8 +90,8 @@ def checkpoint_name(name: str, agility: float, regime_name: str = DEFAULT_REGIME
     if name != "auto":
         return name
     r = regime(regime_name)
-    if r.length_unit == QUAD_LENGTH_UNIT:
-        return "agile" if agility >= AGILE_FROM else "stage2"
+    if r.length_unit == QUAD_LENGTH_UNIT:  # the gentle and agile regimes share their courses' units
+        r = regime("agile" if agility >= AGILE_FROM else "gentle")
     return r.checkpoint
 
 
@@ -183,9 +183,10 @@ def run(args: argparse.Namespace) -> int:
         outputs.check_file(args.png, force=args.force, what="picture (--png)")
     torch.set_num_threads(1)
     course, plan, quad, not_converged, plan_s = plan_from_args(args)
+    reg = regime(args.regime)  # (resolved by plan_from_args)
     refine = not args.no_refine
     if args.reference == "auto":
-        args.reference = "poly4d" if regime(args.regime).smooth else "plan"
+        args.reference = "poly4d" if reg.smooth else "plan"
     ref = plan.reference(dt=0.01, smooth=args.reference == "poly4d")
     extra = {"wind_force": tuple(args.wind)} if args.wind else {}
     disturbance = quad_sim.preset(args.physics, seed=args.seed, **extra)
@@ -219,7 +220,7 @@ def run(args: argparse.Namespace) -> int:
         "agility": args.agility,
         "regime": args.regime,
         "reference": args.reference,
-        "length_unit": regime(args.regime).length_unit,
+        "length_unit": reg.length_unit,
         "mean_speed": float(np.mean(np.linalg.norm(log.velocity, axis=1))),
         "max_speed": float(np.linalg.norm(log.velocity, axis=1).max()),
         "attitude_error_deg": float(att.mean()),

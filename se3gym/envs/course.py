@@ -95,7 +95,7 @@ class Course:
             i = int(low[0])
             where = "the start" if i == 0 else f"waypoint {i}"
             raise ValueError(f"{where} is unreachable: altitude {pts[i, 2]:.3f} m is below {MIN_ALTITUDE} m")
-        legs = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        legs = self.legs()
         far = np.nonzero(legs > MAX_LEG)[0]
         if far.size:
             i = int(far[0])
@@ -193,10 +193,13 @@ def check_legs(course: "Course", length_unit: float = QUAD_LENGTH_UNIT) -> None:
                          f"intermediate waypoints{hint}")
 
 
-def check_random_course(start, leg, altitude, length_unit: float = QUAD_LENGTH_UNIT) -> None:
+def check_random_course(start, leg, altitude, length_unit: float = QUAD_LENGTH_UNIT,
+                        max_bend: float | None = None) -> None:
     """Refuse random-course settings that cannot give a valid course, naming the conflict: legs
     within (0, :func:`max_segment` of ``length_unit``], an altitude range above the floor
-    (:data:`MIN_ALTITUDE`) that holds the start."""
+    (:data:`MIN_ALTITUDE`) that holds the start, a ``max_bend`` in [0, pi] or None."""
+    if max_bend is not None and not (isinstance(max_bend, (int, float)) and 0 <= max_bend <= math.pi):
+        raise ValueError(f"random course: max_bend must be an angle in [0, pi] [rad] or None, got {max_bend!r}")
     start = np.asarray(start, dtype=float)
     if start.shape != (3,) or not np.all(np.isfinite(start)):
         raise ValueError(f"random course: start must be 3 finite numbers [m], got {start.tolist()}")
@@ -231,9 +234,7 @@ def random_course(K: int = 4, seed: int = 0, *, start=(0.0, 0.0, 1.0), leg=(0.35
     if isinstance(K, bool) or not isinstance(K, (int, np.integer)) or K < 1:
         raise ValueError(f"K must be an int >= 1, got {K!r}")
     K = int(K)
-    check_random_course(start, leg, altitude, length_unit)
-    if max_bend is not None and not (isinstance(max_bend, (int, float)) and 0 <= max_bend <= math.pi):
-        raise ValueError(f"random course: max_bend must be an angle in [0, pi] [rad] or None, got {max_bend!r}")
+    check_random_course(start, leg, altitude, length_unit, max_bend)
     rng = np.random.default_rng(seed)
     p = np.asarray(start, dtype=float)
     yaw = 0.0

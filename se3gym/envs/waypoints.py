@@ -146,12 +146,10 @@ class WaypointsConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"WaypointsConfig.{name} must be a finite weight >= 0, got {v!r}")
-        if self.max_bend is not None and not (isinstance(self.max_bend, (int, float)) and 0 <= self.max_bend <= math.pi):
-            raise ValueError(f"WaypointsConfig.max_bend must be an angle in [0, pi] [rad] or None, got {self.max_bend!r}")
         if self.replan_fraction is not None and not 0.0 < self.replan_fraction < 1.0:
             raise ValueError(f"WaypointsConfig.replan_fraction must be in (0, 1) or None, got {self.replan_fraction!r}")
         try:  # a config whose random courses would make reset() raise is refused here
-            check_random_course(self.start, self.leg, self.altitude, self.length_unit)
+            check_random_course(self.start, self.leg, self.altitude, self.length_unit, self.max_bend)
         except ValueError as exc:
             raise ValueError(f"WaypointsConfig: {exc}") from None
         if len(self.render_size) != 2 or min(self.render_size) < 16:
