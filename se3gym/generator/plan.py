@@ -226,7 +226,8 @@ def _completion64(gen, out: dict, bd: Boundary, fit_T: bool = False, reorthonorm
     def a0_exact(T: Tensor, idx: Tensor | None = None) -> Tensor:
         if idx is None:
             return gen.coefficients(zeros, bd64, T, log_g64)
-        return gen.coefficients(zeros[idx], bd64[idx], T, log_g64[idx])
+        sub = Boundary._trusted(*(getattr(bd64, k)[idx] for k in ("g0", "gT", "xi0", "xiT", "dxi0", "dxiT")))
+        return gen.coefficients(zeros[idx], sub, T, log_g64[idx])  # (bd64 was checked: no second validation)
 
     a0_of = _laurent_in_T(a0_exact, T64, gen.cfg.s, gen.cfg.limits.T_max) if fit_T else a0_exact
     a0 = a0_exact(T64)
@@ -262,19 +263,24 @@ def _laurent_in_T(a0_exact, T: Tensor, s: int, T_max: float):
     powers = torch.arange(-1, s, dtype=f64)
     Tf = torch.tensor(_FIT_T, dtype=f64)
     V = Tf[:, None] ** powers  # (n_fit, n_pow)
-    samples = torch.stack([a0_exact(torch.full_like(T, float(t))) for t in Tf], 0)  # (n_fit, B, 6, n+1)
-    A = torch.linalg.lstsq(V, samples.reshape(len(Tf), -1)).solution.reshape((len(powers),) + samples.shape[1:])
+    checks = (T, torch.full_like(T, T_EPS), torch.full_like(T, T_max))
+    B, n_fit = T.shape[0], len(Tf)
+    # every sample and check in one completion call (the batch repeated: one call costs as much as a few)
+    Ts = torch.cat([torch.full_like(T, float(t)) for t in Tf] + list(checks))
+    values = a0_exact(Ts, torch.arange(B).repeat(n_fit + len(checks))).reshape((n_fit + len(checks), B) + (6, -1))
+    samples = values[:n_fit]  # (n_fit, B, 6, n+1)
+    A = torch.linalg.lstsq(V, samples.reshape(n_fit, -1)).solution.reshape((len(powers),) + samples.shape[1:])
 
     def a0_fit(Tv: Tensor, idx: Tensor | None = None) -> Tensor:
         Ai = A if idx is None else A[:, idx]
         return torch.einsum("pb,pbij->bij", Tv[None, :] ** powers[:, None], Ai)
 
-    for Tv in (T, torch.full_like(T, T_EPS), torch.full_like(T, T_max)):
-        exact = a0_exact(Tv)
+    for Tv, exact in zip(checks, values[n_fit:]):
         scale = exact.abs().amax().clamp_min(1.0)
         if not bool(((a0_fit(Tv) - exact).abs().amax() <= 1e-9 * scale)):
             return a0_exact
     a0_fit.exact = a0_exact
+    a0_fit.laurent = (powers, A)  # (P,), (P, B, 6, n+1): what the compiled polish evaluates
     return a0_fit
 
 
@@ -298,20 +304,18 @@ def _refine(gen, out: dict, bd: Boundary, W: Tensor, tol: float, max_iter: int, 
     W64 = metrics.regularize(W.to(torch.float64))  # a float32 metric is symmetric only to float32 rounding
     e0 = None
     if polish_iterations > 0:
-        from se3gym.generator.polish import polish_energy
+        from se3gym.generator.polish import polish_phases
 
-        e0 = pose_error(TwistPolynomial.from_normalized(a0 + c64 @ M, T64).end_pose(gen.cfg.n_steps), g_rel, W64)
         # two phases: the unconstrained optimum first, then from there with the limit penalty (started
         # at the network's plan, the penalised iteration stalled further from the optimum: on the WCB
         # benchmark problems 1.13x against 1.08x the optimizer's objective, batched)
-        for limits in (None, gen.cfg.limits):
-            pol = polish_energy(a0, M, c64, T64, g_rel, W64, gen.cfg.s, gen.cfg.n_steps,
-                                iterations=polish_iterations, a0_of_T=a0_of if free_T else None, alpha_t=alpha_t,
-                                T_bounds=(T_EPS, gen.cfg.limits.T_max), rtol=POLISH_RTOL, limits=limits)
-            c64 = pol.c
-            if free_T:
-                T64 = pol.T
-                a0 = getattr(a0_of, "exact", a0_of)(T64)  # the boundary data exact again
+        pol = polish_phases(a0, M, c64, T64, g_rel, W64, gen.cfg.s, gen.cfg.n_steps, (None, gen.cfg.limits),
+                            iterations=polish_iterations, a0_of_T=a0_of if free_T else None, alpha_t=alpha_t,
+                            T_bounds=(T_EPS, gen.cfg.limits.T_max), rtol=POLISH_RTOL)
+        c64, e0 = pol.c, pol.initial_pose_error
+        if free_T:
+            T64 = pol.T
+            a0 = getattr(a0_of, "exact", a0_of)(T64)  # the boundary data exact again
     res = gauss_newton(a0, M, c64, T64, g_rel, W64, gen.cfg.n_steps, tol=tol, max_iter=max_iter, jacobian=jacobian)
     if e0 is not None:
         res.initial_error = e0  # the network's own pose error, before the polish moved it

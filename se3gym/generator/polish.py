@@ -39,7 +39,7 @@ from torch import Tensor
 from se3gym.generator.refine import jacobian_grid, pose_jacobian
 from se3gym.geometry import se3
 from se3gym.geometry.connection import LeviCivita, metric_inverse
-from se3gym.trajectory import T_EPS, T_MAX, TwistPolynomial
+from se3gym.trajectory import T_EPS, T_MAX, TwistPolynomial, _kernels, integrate
 from se3gym.trajectory.jets import gauss_legendre
 
 
@@ -64,6 +64,8 @@ class PolishResult:
         iterations: (B,) int64 accepted steps per problem (the result is the accepted iterate of
             lowest objective whose pose error stays within max(10x the start's, E_OK), or the start).
         T: (B,) durations [s] after the polish (the given ones when T is fixed).
+        initial_pose_error: (B,) ``|r|_W^2`` at the start (the compiled path and
+            :func:`polish_phases` give it; None otherwise).
     """
 
     c: Tensor
@@ -71,6 +73,7 @@ class PolishResult:
     initial_energy: Tensor
     iterations: Tensor
     T: Tensor | None = None
+    initial_pose_error: Tensor | None = None
 
 
 class DynPenalty:
@@ -107,6 +110,8 @@ class DynPenalty:
         for n, _, x in self._rates(a, T):
             r = torch.stack((x[..., :3].norm(dim=-1), x[..., 3:].norm(dim=-1)), -1) / self.bounds[n]
             out.append(torch.relu(r - 1.0))  # (b, M, 2)
+        if not out:  # s = 1: no rates are limited
+            return a.new_zeros(a.shape[0], 0)
         return torch.cat(out, 1).flatten(1) * (w / self.M).sqrt()[:, None]
 
     def jacobian(self, a: Tensor, T: Tensor, w: Tensor, Mc: Tensor) -> tuple[Tensor, Tensor]:
@@ -126,6 +131,8 @@ class DynPenalty:
             Phi = (self.P[n] @ Mc.T) / T[:, None, None] ** i  # (b, M, n_c): d x_comp / d c_comp,n
             U = torch.stack(rows, 2)  # (b, M, 2, 6)
             J.append((U[..., None] * Phi[:, :, None, None, :]).flatten(-2))  # (b, M, 2, 6 n_c)
+        if not R:  # s = 1: no rates are limited
+            return a.new_zeros(a.shape[0], 0), a.new_zeros(a.shape[0], 0, 6 * Mc.shape[0])
         scale = (w / self.M).sqrt()
         R, J = torch.cat(R, 1).flatten(1), torch.cat(J, 1).flatten(1, 2)
         return R * scale[:, None], J * scale[:, None, None]
@@ -325,9 +332,11 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
         alpha_t: time weight [energy units / s] (free T only).
         T_bounds: ``(T_min, T_max)`` [s] of a free T.
         rtol: a problem stops once an undamped step (relative damping <= :data:`MU_CONVERGED`) near
-            the pose constraint lowers its merit by less than ``rtol`` relative, or once no step is
-            accepted at the largest damping; the others go on (only the active problems are
-            computed). 0: every problem runs ``iterations`` steps unless stuck.
+            the pose constraint lowers its merit by less than ``rtol`` relative, once a rejected
+            candidate's merit is within ``rtol`` of the current one (the rounding floor: more damping
+            would only shrink the steps), or once no step is accepted at the largest damping; the
+            others go on (only the active problems are computed). 0: every problem runs
+            ``iterations`` steps unless stuck.
         limits: dynamic limits (:class:`~se3gym.problem.Limits`) to respect, as the penalty
             ``dyn_weight * o_0 * c_dyn`` on ``dyn_points`` points (:class:`DynPenalty`; ``o_0`` the
             start's objective, so the weight is relative); None: no limits.
@@ -335,14 +344,17 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     Returns:
         :class:`PolishResult` (the pose is *not* yet refined to tolerance: run ``gauss_newton``).
     """
+    lo, hi = math.log(T_bounds[0]), math.log(T_bounds[1])
+    if limits is not None and (not (dyn_weight > 0 and math.isfinite(dyn_weight)) or int(dyn_points) < 1):
+        raise ValueError(f"dyn_weight must be > 0 and dyn_points >= 1, got {dyn_weight!r}, {dyn_points!r}")
+    if _kernels.serves(a0, M, c0, T, g_target, W) and (a0_of_T is None or hasattr(a0_of_T, "laurent")):
+        return _compiled(a0, M, c0, T, g_target, W, s, n_steps, [limits], iterations, mu0, a0_of_T, alpha_t,
+                         T_bounds, rtol, dyn_weight, dyn_points)
     prob = _PolishProblem(a0, M, g_target, W, s, n_steps, a0_of_T, alpha_t)
     B, f64 = c0.shape[0], torch.float64
-    lo, hi = math.log(T_bounds[0]), math.log(T_bounds[1])
     everyone = torch.arange(B)
     c, T = c0.clone(), T.clone()
     if limits is not None:  # the penalty weight, relative to the start's objective
-        if not (dyn_weight > 0 and math.isfinite(dyn_weight)) or int(dyn_points) < 1:
-            raise ValueError(f"dyn_weight must be > 0 and dyn_points >= 1, got {dyn_weight!r}, {dyn_points!r}")
         o0 = prob.objective(c, T, everyone)  # (no limits yet: the start's plain objective)
         prob.dyn, prob.w_dyn = DynPenalty(limits, s, M.shape[1], int(dyn_points)), dyn_weight * o0.clamp_min(1e-12)
     _, J0, e0 = prob.merit(c, T, torch.zeros(B, dtype=f64), everyone)
@@ -381,6 +393,142 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
         iters[idx] += ok.long()
         if rtol > 0:
             small = ok & (mui <= MU_CONVERGED) & (e_new <= e_ok[idx]) & (m_old - m_new <= rtol * m_new.abs())
-            stuck = ~ok & (mui >= MU_MAX)
+            # stuck: no step at the largest damping, or a rejected candidate within rtol of the merit
+            # (the iteration is at the merit's rounding floor: more damping only shrinks the steps)
+            stuck = ~ok & ((mui >= MU_MAX) | ((m_new - m_old).abs() <= rtol * m_old.abs()))
             active[idx] = ~(small | stuck)
     return PolishResult(c=best_c, energy=best_J, initial_energy=J0, iterations=iters, T=best_T)
+
+
+def _node_derivatives(nodes: Tensor, n1: int, orders: int) -> Tensor:
+    """(orders, Q, n+1) ``d^k/du^k u^j`` at the nodes (the rows of :func:`residual_jacobian`'s ``Phi``)."""
+    k = torch.arange(n1, dtype=nodes.dtype)
+    out = []
+    for order in range(orders):
+        falling = torch.ones(n1, dtype=nodes.dtype)
+        for m in range(order):
+            falling = falling * (k - m)
+        out.append(torch.where(k >= order, nodes[:, None] ** (k - order).clamp_min(0), torch.zeros((), dtype=nodes.dtype))
+                   * falling)
+    return torch.stack(out)
+
+
+_STATIC: dict = {}  # the compiled polish's per-model arrays, by (M, s, n_steps, limits, points)
+
+
+def _static_arrays(M: Tensor, s: int, n_steps: int, limits, dyn_points: int) -> tuple:
+    """The arrays of :func:`._polish_kernel.polish_kernel` that depend only on the model (its
+    completion map ``M``, order, integrator steps, limits): node powers, quadrature, limit grid,
+    Magnus node powers and the pose Jacobian's weighted basis; cached (a handful of models)."""
+    import numpy as np
+
+    f64 = torch.float64
+    M = M.detach().to(f64).cpu()
+    key = (M.numpy().tobytes(), tuple(M.shape), int(s), int(n_steps), None if limits is None else repr(limits),
+           int(dyn_points))
+    hit = _STATIC.get(key)
+    if hit is not None:
+        return hit
+    n1 = M.shape[1]
+    nodes, weights = gauss_legendre(s * (n1 - 1) + 1, f64)
+    Pk = _node_derivatives(nodes, n1, s)
+    if limits is not None:
+        dyn = DynPenalty(limits, s, n1, int(dyn_points))
+        Pd = torch.stack(dyn.P) if dyn.P else torch.zeros(0, dyn.M, n1, dtype=f64)
+        bounds = dyn.bounds.reshape(-1, 2)
+    else:
+        Pd, bounds = torch.zeros(0, 1, n1, dtype=f64), torch.ones(0, 2, dtype=f64)
+    phi, wq = jacobian_grid(M, n_steps)
+    PkT, PMkT = Pk.transpose(1, 2), (Pk @ M.T).transpose(1, 2)  # node axis last
+    out = tuple(np.ascontiguousarray(x.numpy()) for x in (M, PkT, PMkT, weights.sqrt(), Pd, Pd @ M.T, bounds))
+    out = out + (integrate._node_powers_T(n1, n_steps), np.ascontiguousarray((wq[:, None] * phi).numpy()))
+    if len(_STATIC) >= 16:
+        _STATIC.clear()
+    _STATIC[key] = out
+    return out
+
+
+def _problem_arrays(W: Tensor, g_target: Tensor) -> tuple:
+    """Per-problem float64 arrays of the compiled polish: W, W^-1, its Cholesky factor, the
+    Christoffel array and the inverse goals."""
+    import numpy as np
+
+    f64 = torch.float64
+    W = W.detach().to(f64)
+    Wn = W.numpy()
+    gi = se3.inverse(g_target.detach().to(f64)).numpy()
+    return tuple(np.ascontiguousarray(x) for x in (gi, Wn, np.linalg.inv(Wn), np.linalg.cholesky(Wn),
+                                                     christoffel(W).numpy()))
+
+
+def polish_phases(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor, W: Tensor, s: int,
+                  n_steps: int, phases, *, iterations: int = 4, mu0: float = 1e-6, a0_of_T=None,
+                  alpha_t: float = 0.0, T_bounds: tuple[float, float] = (T_EPS, T_MAX), rtol: float = 0.0,
+                  dyn_weight: float = DYN_WEIGHT, dyn_points: int = DYN_POINTS) -> PolishResult:
+    """:func:`polish_energy` once per entry of ``phases`` (each ``None`` or the :class:`~se3gym.problem.Limits`
+    of that phase), each phase from the last one's result (``a0`` follows a free T exactly).
+
+    The compiled kernel runs all phases in one pass per problem (:mod:`._polish_kernel`; every
+    limited phase must have the same limits). ``iterations`` are each phase's; the result's
+    ``iterations`` are summed over the phases, ``initial_energy`` is the first phase's start,
+    ``initial_pose_error`` the start's ``|r|_W^2``.
+    """
+    phases = list(phases)
+    if not phases:
+        raise ValueError("phases must name at least one phase (None or Limits)")
+    limited = [p for p in phases if p is not None]
+    if any(p != limited[0] for p in limited):
+        raise ValueError(f"every limited phase must have the same limits, got {limited!r}")
+    if limited and (not (dyn_weight > 0 and math.isfinite(dyn_weight)) or int(dyn_points) < 1):
+        raise ValueError(f"dyn_weight must be > 0 and dyn_points >= 1, got {dyn_weight!r}, {dyn_points!r}")
+    if _kernels.serves(a0, M, c0, T, g_target, W) and (a0_of_T is None or hasattr(a0_of_T, "laurent")):
+        return _compiled(a0, M, c0, T, g_target, W, s, n_steps, phases, iterations, mu0, a0_of_T, alpha_t,
+                         T_bounds, rtol, dyn_weight, dyn_points)
+    from se3gym.trajectory import pose_error
+
+    e0 = pose_error(TwistPolynomial.from_normalized(a0 + c0 @ M, T).end_pose(n_steps), g_target, W)
+    c, Tv, iters, first = c0, T, None, None
+    for limits in phases:
+        pol = polish_energy(a0, M, c, Tv, g_target, W, s, n_steps, iterations=iterations, mu0=mu0,
+                            a0_of_T=a0_of_T, alpha_t=alpha_t, T_bounds=T_bounds, rtol=rtol, limits=limits,
+                            dyn_weight=dyn_weight, dyn_points=dyn_points)
+        c, iters = pol.c, pol.iterations if iters is None else iters + pol.iterations
+        first = pol.initial_energy if first is None else first
+        if a0_of_T is not None:
+            Tv = pol.T
+            a0 = getattr(a0_of_T, "exact", a0_of_T)(Tv)
+    return PolishResult(c=c, energy=pol.energy, initial_energy=first, iterations=iters, T=Tv,
+                        initial_pose_error=e0)
+
+
+def _compiled(a0, M, c0, T, g_target, W, s, n_steps, phases, iterations, mu0, a0_of_T, alpha_t, T_bounds, rtol,
+              dyn_weight, dyn_points) -> PolishResult:
+    """:func:`polish_phases` by the compiled per-problem loop (:mod:`._polish_kernel`)."""
+    import numpy as np
+
+    from se3gym.generator._polish_kernel import polish_kernel
+
+    f64 = torch.float64
+    B = c0.shape[0]
+    limits = next((p for p in phases if p is not None), None)
+    Mn, PkT, PMkT, sw, Pd, PMd, bounds, VT, wphi = _static_arrays(M, s, n_steps, limits, dyn_points)
+    if a0_of_T is None:
+        powers, A = torch.zeros(1, dtype=f64), a0.detach().to(f64)[:, None]
+    else:
+        powers, A = a0_of_T.laurent
+        A = A.permute(1, 0, 2, 3)
+    gi, Wn, Winv, L, gamma = _problem_arrays(W, g_target)
+    c = np.ascontiguousarray(c0.detach().to(f64).numpy())
+    Tn = np.ascontiguousarray(T.detach().to(f64).numpy())
+    c_out, T_out = np.empty((B, 6, Mn.shape[0])), np.empty(B)
+    J_out, J0_out, E0_out, iters = np.empty(B), np.empty(B), np.empty(B), np.zeros(B, dtype=np.int64)
+    flags = np.array([p is not None for p in phases], dtype=np.int64)
+    _kernels.run(polish_kernel, B, np.ascontiguousarray(A.numpy()), powers.numpy(), Mn, c, Tn, gi, Wn, Winv, L,
+                 gamma, PkT, PMkT, sw, Pd, PMd, bounds, VT, wphi, int(s), a0_of_T is not None, float(alpha_t),
+                 _PolishProblem.h_t, flags, float(dyn_weight), math.log(T_bounds[0]), math.log(T_bounds[1]),
+                 int(iterations), float(mu0), float(rtol), E_OK, MU_MIN, MU_MAX, MU_CONVERGED,
+                 c_out, T_out, J_out, J0_out, E0_out, iters)
+    T_new = torch.from_numpy(T_out) if a0_of_T is not None else T.detach().to(f64).clone()
+    return PolishResult(c=torch.from_numpy(c_out), energy=torch.from_numpy(J_out),
+                        initial_energy=torch.from_numpy(J0_out), iterations=torch.from_numpy(iters), T=T_new,
+                        initial_pose_error=torch.from_numpy(E0_out))

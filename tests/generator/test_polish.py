@@ -146,7 +146,7 @@ def test_the_fitted_duration_form_is_the_completion(model):
     torch.testing.assert_close(a0_of(T[idx], idx), a0[idx], rtol=1e-10, atol=1e-10)
 
     def not_laurent(Tv, idx=None):
-        return torch.exp(Tv)[:, None, None] * torch.ones(Tv.shape[0], 6, 13, dtype=F64)
+        return torch.exp(Tv)[:, None, None] * torch.ones(Tv.shape[0], 6, 13, dtype=F64)  # idx: the batch rows
 
     assert _laurent_in_T(not_laurent, T, 3, 10.0) is not_laurent
 
