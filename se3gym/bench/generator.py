@@ -13,6 +13,9 @@ and its refined variants are timed in interleaved rounds, so the extra times com
 - energy refinement: the extra time of ``refine="energy"`` (energy polish at the network's T, then
   the pose refinement) for the batch and for one problem, with the mean energy ``J_s`` before
   and after (pose-refined vs energy-refined plans of the same problems);
+- the cheap mode (issue 18): ``gen.plan(..., refine="fast")`` whole (network, energy polish with T
+  free, pose refinement) for the batch and for one problem, and the same on the torch paths
+  (``_torch`` rows; the batch on the torch paths is timed once: seconds);
 - the reference optimizer (:func:`se3gym.solvers.optimize`, free T) on ``--n-ref`` problems, one at
   a time; speed-up = reference seconds per problem / generator seconds per problem (batched and
   single).
@@ -31,7 +34,8 @@ from se3gym.bench.common import RESULTS_DIR, machine_info, markdown_table, write
 
 
 # the issue's speed aims on the 2-core CPU [ms] (``batch_*``: per batch of 512 problems)
-TARGETS = {"batch_plan_integrate_ms": "<= 20", "single_plan_ms": "<= 2", "batch_refine_tol1e-6_extra_ms": "<= 5"}
+TARGETS = {"batch_plan_integrate_ms": "<= 20", "single_plan_ms": "<= 2", "batch_refine_tol1e-6_extra_ms": "<= 5",
+           "batch_fast_ms": "<= 50 (issue 18)", "single_fast_ms": "<= 5 (issue 18)"}
 
 
 def build_parser(parser: argparse.ArgumentParser) -> None:
@@ -126,6 +130,10 @@ def run(args: argparse.Namespace) -> int:
         args.repeats)
     t_batch_energy = _best(lambda: gen.plan(bd, W, refine="energy", warn=False).poses(n_steps), max(1, args.repeats // 2))
     t_single_energy = _best(lambda: gen.plan(one_bd, one_W, refine="energy", warn=False), args.repeats)
+    fast_one = lambda: gen.plan(one_bd, one_W, refine="fast", warn=False)  # noqa: E731
+    t_single_fast, t_single_fast_torch = _best_interleaved([fast_one, torch_only(fast_one)], args.repeats)
+    t_batch_fast = _best(lambda: gen.plan(bd, W, refine="fast", warn=False), max(1, args.repeats // 2))
+    t_batch_fast_torch = _best(torch_only(lambda: gen.plan(bd, W, refine="fast", warn=False)), 1)
     pose_refined, info = gen.plan(bd, W, refine=True, return_info=True, warn=False)
     energy_refined, info_e = gen.plan(bd, W, refine="energy", return_info=True, warn=False)
     W64 = metrics.regularize(W.double())  # float32 W is symmetric only to float32 rounding
@@ -154,6 +162,12 @@ def run(args: argparse.Namespace) -> int:
         "energy_energy_refined_mean": float(J_energy.mean()),
         "energy_ratio_median": float((J_energy / J_pose).median()),
         "energy_refined_pose_error_max": float(info_e.pose_error.max()),
+        "batch_fast_ms": 1e3 * t_batch_fast,
+        "batch_fast_torch_ms": 1e3 * t_batch_fast_torch,
+        "single_fast_ms": 1e3 * t_single_fast,
+        "single_fast_torch_ms": 1e3 * t_single_fast_torch,
+        "fast_speedup_compiled_vs_torch_batch": t_batch_fast_torch / t_batch_fast,
+        "fast_speedup_compiled_vs_torch_single": t_single_fast_torch / t_single_fast,
     }
     if args.n_ref:
         from se3gym.generator.evaluate import reference
@@ -163,7 +177,7 @@ def run(args: argparse.Namespace) -> int:
         result.update(reference_s_per_problem=t_ref, reference_success=float(ref["success"].mean()),
                       speedup_batched=t_ref / (t_batch / args.batch), speedup_single=t_ref / t_single)
     rows = [[k, v, TARGETS.get(k, "")] for k, v in result.items() if k != "machine"]
-    table = markdown_table(["figure", "value", "target (issue 5, batch 512)"], rows)
+    table = markdown_table(["figure", "value", "target (issue 5 unless named; batch 512)"], rows)
     md = "# Generator speed\n\n" + table + "\n\n" + (
         f"Machine: {result['machine']['cpu']}, {result['machine']['cpu_count']} CPUs, torch "
         f"{result['machine']['torch']}, {args.threads} threads. Best of {args.repeats} after a warm-up "

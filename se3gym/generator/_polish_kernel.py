@@ -28,7 +28,7 @@ import math
 import numpy as np
 
 from se3gym.generator._refine_kernel import _linearize
-from se3gym.trajectory._kernels import N_PLANES, grid_into, log_into, njit, solve_into, twists_into
+from se3gym.trajectory._kernels import N_PLANES, exp_into, grid_into, log_into, njit, solve_into, twists_into
 
 try:  # sums may be reassociated (SIMD): 2-3x faster reductions, rounding-level differences only
     import numba
@@ -388,18 +388,18 @@ def _kkt_solve(Hm, mu, floor, Jp, g, r, sol, Lc, Y, S, y):
 
 
 @njit
-def polish_kernel(A, powers, M, c, T, ginv, W, Winv, L, gamma, PkT, PMkT, sw, Pd, PMd, bounds, VT, wphi,
+def polish_kernel(A, powers, M, c, T, goal, W, Winv, L, gamma, PkT, PMkT, sw, Pd, PMd, bounds, VT, wphi,
                   s, free, alpha_t, h_t, phases, dyn_weight, lo_T, hi_T, iterations, mu0, rtol,
                   e_floor, mu_min, mu_max, mu_conv, c_out, T_out, J_out, J0_out, E0_out, iters_out, lo, hi):
     """Polish problems ``[lo, hi)``: A (B, P, 6, n+1) the completion at ``c = 0`` as a Laurent
     polynomial in T (``powers`` (P,); one power 0 for a fixed T), M (n_c, n+1), c (B, 6, n_c) start,
-    T (B,), ginv (B, 4, 4) inverse goals, W/Winv/L (B, 6, 6) metrics, their inverses and Cholesky
+    T (B,), goal (B, 4, 4) goal poses (re-orthonormalised here, as ``exp(log(goal))``), W/Winv/L (B, 6, 6) metrics, their inverses and Cholesky
     factors, gamma (B, 6, 6, 6) Christoffel arrays, PkT (s, n+1, Q) / PMkT (s, n_c, Q) node powers'
     derivatives (and times ``M^T``), node axis last, sw (Q,) square-root weights, Pd (orders, Mp, n+1) / PMd the
     limit grid's, bounds (orders, 2), VT (n+1, 2 N) Magnus node powers, wphi (N + 1, n_c) the
     Simpson-weighted free basis on the grid, ``h_t`` the central-difference step in log T,
     ``phases`` (n_phases,) int: one polish per entry, each from the last one's result, with the
-    limit penalty where the entry is 1. Writes the returned iterate into c_out / T_out, its
+    limit penalty where the entry is 1, ``iterations`` (n_phases,) int its step budgets. Writes the returned iterate into c_out / T_out, its
     objective into J_out (the last phase's), the start's objective and pose error into J0_out /
     E0_out (the first phase's) and the accepted steps of all phases into iters_out."""
     nc, n1 = M.shape
@@ -429,6 +429,7 @@ def polish_kernel(A, powers, M, c, T, ginv, W, Winv, L, gamma, PkT, PMkT, sw, Pd
     P = np.empty((N_PLANES, nN))
     G = np.empty((nN + 1, 4, 4))
     gT = np.empty((4, 4))
+    gib = np.zeros((4, 4))
     r = np.empty(6)
     rp = np.empty(6)
     rm = np.empty(6)
@@ -451,9 +452,18 @@ def polish_kernel(A, powers, M, c, T, ginv, W, Winv, L, gamma, PkT, PMkT, sw, Pd
     ci = np.empty((6, nc))
     best_c = np.empty((6, nc))
     Kc = np.empty((6, 6))
+    JJ = np.empty((6, 6))
     y = np.empty((6, 1))
     for b in range(lo, hi):
-        Ab, Wb, Lb, gb, gib = A[b], W[b], L[b], gamma[b], ginv[b]
+        Ab, Wb, Lb, gb = A[b], W[b], L[b], gamma[b]
+        log_into(goal[b], r)  # the goal re-orthonormalised (a float32 goal is a rotation only to float32)
+        exp_into(r[0], r[1], r[2], r[3], r[4], r[5], gT)
+        for i in range(3):  # goal^-1 = [[R^T, -R^T d], [0, 1]]
+            for j in range(3):
+                gib[i, j] = gT[j, i]
+        for i in range(3):
+            gib[i, 3] = -(gib[i, 0] * gT[0, 3] + gib[i, 1] * gT[1, 3] + gib[i, 2] * gT[2, 3])
+        gib[3, 3] = 1.0
         for i in range(6):
             for l in range(nc):
                 ci[i, l] = c[b, i, l]
@@ -486,60 +496,68 @@ def polish_kernel(A, powers, M, c, T, ginv, W, Winv, L, gamma, PkT, PMkT, sw, Pd
             best_J = Jc
             mu = mu0
             rho = 0.0
-            for _ in range(iterations):
-                # --- the KKT step at (ci, Ti)
-                _coefficients(Ab, powers, Ti, ci, M, a)
-                _energy_residuals(a, Ti, Lb, gb, PkT, sw, s, V, R, tmp)
-                if with_dyn:
-                    _dyn_residuals(a, Ti, Pd, bounds, wsc, R, ne)
-                _energy_jacobian(V, Ti, Lb, gb, PMkT, sw, s, Jt, Cm, Bm, Gx, Hx, tmp)
-                _pose(a, Ti, VT, gib, Wb, X, P, G, gT, r)
-                _linearize(G, r, Ti, wphi, S, Aj, Rh, Jl, rneg, scratch)
-                for i in range(6):  # Jp = A [[SR, 0], [SD, SR]] (columns of c's layout)
-                    for j in range(3):
-                        for l in range(nc):
-                            col = j * nc + l
+            # R, V, G and r hold the current iterate's residuals, node twists, grid poses and pose
+            # residual (from the start above, later from the accepted candidate's merit); after a
+            # rejected step the iterate is unchanged, so the linearisation (H, g, Jp, r) is kept and
+            # only the damping changes
+            fresh = True
+            for _ in range(iterations[ph]):
+                if fresh:  # --- the linearisation at (ci, Ti)
+                    _coefficients(Ab, powers, Ti, ci, M, a)
+                    _energy_jacobian(V, Ti, Lb, gb, PMkT, sw, s, Jt, Cm, Bm, Gx, Hx, tmp)
+                    _linearize(G, r, Ti, wphi, S, Aj, Rh, Jl, rneg, scratch)
+                    for i in range(6):  # Jp = A [[SR, 0], [SD, SR]] (columns of c's layout)
+                        for j in range(3):
+                            for l in range(nc):
+                                col = j * nc + l
+                                acc = 0.0
+                                acc2 = 0.0
+                                for p in range(6):
+                                    acc += Aj[i, p] * S[p, col]
+                                for p in range(3):
+                                    acc2 += Aj[i, 3 + p] * S[p, col]
+                                Jp[i, col] = acc
+                                Jp[i, (j + 3) * nc + l] = acc2
+                    if free:  # the log T column by central differences
+                        Tp, Tm = Ti * math.exp(h_t), Ti * math.exp(-h_t)
+                        _coefficients(Ab, powers, Tp, ci, M, a)
+                        _energy_residuals(a, Tp, Lb, gb, PkT, sw, s, V, Rp, tmp)
+                        if with_dyn:
+                            _dyn_residuals(a, Tp, Pd, bounds, wsc, Rp, ne)
+                        _pose(a, Tp, VT, gib, Wb, X, P, G, gT, rp)
+                        _coefficients(Ab, powers, Tm, ci, M, a)
+                        _energy_residuals(a, Tm, Lb, gb, PkT, sw, s, V, Rm, tmp)
+                        if with_dyn:
+                            _dyn_residuals(a, Tm, Pd, bounds, wsc, Rm, ne)
+                        _pose(a, Tm, VT, gib, Wb, X, P, G, gT, rm)
+                        for k in range(nr):
+                            dR[k] = (Rp[k] - Rm[k]) / (2.0 * h_t)
+                        for k in range(ne):
+                            Jt[nv, k] = dR[k]
+                        for i in range(6):
+                            Jp[i, nv] = (rp[i] - rm[i]) / (2.0 * h_t)
+                        _coefficients(Ab, powers, Ti, ci, M, a)  # back at T for the limit rows
+                    Hm[:, :] = 0.0
+                    g[:] = 0.0
+                    _normal_add(Jt, R, ne, Hm, g)
+                    if with_dyn:
+                        m = _dyn_rows(a, Ti, Pd, PMd, bounds, wsc, R[ne:], dR[ne:], free, nv, Jd, Rd)
+                        if m > 0:
+                            _normal_add(Jd, Rd, m, Hm, g)
+                    if free:  # the time residual sqrt(alpha_t T): d / d log T = sqrt(alpha_t T) / 2
+                        rt = math.sqrt(alpha_t * Ti)
+                        Hm[nv, nv] += 0.25 * rt * rt
+                        g[nv] += 0.5 * rt * rt
+                    dmax = 0.0
+                    for k in range(nx):
+                        dmax = max(dmax, Hm[k, k])
+                    for i in range(6):  # the second-order correction's Jc Jc^T (Jc = Jp[:, :nv])
+                        for j in range(6):
                             acc = 0.0
-                            acc2 = 0.0
-                            for p in range(6):
-                                acc += Aj[i, p] * S[p, col]
-                            for p in range(3):
-                                acc2 += Aj[i, 3 + p] * S[p, col]
-                            Jp[i, col] = acc
-                            Jp[i, (j + 3) * nc + l] = acc2
-                if free:  # the log T column by central differences
-                    Tp, Tm = Ti * math.exp(h_t), Ti * math.exp(-h_t)
-                    _coefficients(Ab, powers, Tp, ci, M, a)
-                    _energy_residuals(a, Tp, Lb, gb, PkT, sw, s, V, Rp, tmp)
-                    if with_dyn:
-                        _dyn_residuals(a, Tp, Pd, bounds, wsc, Rp, ne)
-                    _pose(a, Tp, VT, gib, Wb, X, P, G, gT, rp)
-                    _coefficients(Ab, powers, Tm, ci, M, a)
-                    _energy_residuals(a, Tm, Lb, gb, PkT, sw, s, V, Rm, tmp)
-                    if with_dyn:
-                        _dyn_residuals(a, Tm, Pd, bounds, wsc, Rm, ne)
-                    _pose(a, Tm, VT, gib, Wb, X, P, G, gT, rm)
-                    for k in range(nr):
-                        dR[k] = (Rp[k] - Rm[k]) / (2.0 * h_t)
-                    for k in range(ne):
-                        Jt[nv, k] = dR[k]
-                    for i in range(6):
-                        Jp[i, nv] = (rp[i] - rm[i]) / (2.0 * h_t)
-                    _coefficients(Ab, powers, Ti, ci, M, a)  # back at T for the limit rows
-                Hm[:, :] = 0.0
-                g[:] = 0.0
-                _normal_add(Jt, R, ne, Hm, g)
-                if with_dyn:
-                    m = _dyn_rows(a, Ti, Pd, PMd, bounds, wsc, R[ne:], dR[ne:], free, nv, Jd, Rd)
-                    if m > 0:
-                        _normal_add(Jd, Rd, m, Hm, g)
-                if free:  # the time residual sqrt(alpha_t T): d / d log T = sqrt(alpha_t T) / 2
-                    rt = math.sqrt(alpha_t * Ti)
-                    Hm[nv, nv] += 0.25 * rt * rt
-                    g[nv] += 0.5 * rt * rt
-                dmax = 0.0
-                for k in range(nx):
-                    dmax = max(dmax, Hm[k, k])
+                            for k in range(nv):
+                                acc += Jp[i, k] * Jp[j, k]
+                            JJ[i, j] = acc
+                    fresh = False
                 if not _kkt_solve(Hm, mu, 1e-12 * dmax, Jp, g, r, sol, Lc, Yk, Sk, yk):
                     # not numerically positive definite: the whole KKT system by elimination
                     for i in range(nx + 6):
@@ -576,10 +594,7 @@ def polish_kernel(A, powers, M, c, T, ginv, W, Winv, L, gamma, PkT, PMkT, sw, Pd
                 _pose(a, T_c, VT, gib, Wb, X, P, G, gT, rp)
                 for i in range(6):  # soc = Jc^T (Jc Jc^T)^-1 r(cand)
                     for j in range(6):
-                        acc = 0.0
-                        for k in range(nv):
-                            acc += Jp[i, k] * Jp[j, k]
-                        Kc[i, j] = acc
+                        Kc[i, j] = JJ[i, j]
                     y[i, 0] = rp[i]
                 solve_into(Kc, y)
                 for i in range(6):
@@ -604,6 +619,11 @@ def polish_kernel(A, powers, M, c, T, ginv, W, Winv, L, gamma, PkT, PMkT, sw, Pd
                     Ti = T_c
                     Jc = J_new
                     ec = e_new
+                    for k in range(nr):  # V and G are the candidate's already
+                        R[k] = Rp[k]
+                    for i in range(6):
+                        r[i] = rp[i]
+                    fresh = True
                     if J_new < best_J and e_new <= e_ok:
                         best_c[:, :] = cand
                         best_T = T_c

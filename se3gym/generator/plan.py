@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from functools import lru_cache
 from dataclasses import dataclass, field
 
 import torch
@@ -250,6 +251,15 @@ def coefficient_map(gen, bd64: Boundary, T64: Tensor, log_g64: Tensor, a0: Tenso
 _FIT_T = (0.5, 0.7, 1.0, 1.4, 2.0, 2.8)  # durations [s] at which the Laurent form is fitted
 
 
+@lru_cache(maxsize=8)
+def _laurent_basis(s: int) -> tuple[Tensor, Tensor]:
+    """The powers ``T^-1 .. T^(s-1)`` of :func:`_laurent_in_T` and the pseudo-inverse (P, n_fit) of
+    their values at :data:`_FIT_T` (float64): the fit is one product."""
+    powers = torch.arange(-1, s, dtype=torch.float64)
+    V = torch.tensor(_FIT_T, dtype=torch.float64)[:, None] ** powers
+    return powers, torch.linalg.pinv(V)
+
+
 def _laurent_in_T(a0_exact, T: Tensor, s: int, T_max: float):
     """A fast ``a0_of(T, idx)`` equal to ``a0_exact``: with the boundary data fixed the completed
     coefficients at ``c = 0`` are a Laurent polynomial in T (the twist derivative data enter the
@@ -259,26 +269,24 @@ def _laurent_in_T(a0_exact, T: Tensor, s: int, T_max: float):
     model whose completion has another form) the exact map is returned instead. The fit agrees to
     ~1e-11 relative; ``a0_of.exact`` is the exact map (for the final coefficients).
     """
-    f64 = torch.float64
-    powers = torch.arange(-1, s, dtype=f64)
-    Tf = torch.tensor(_FIT_T, dtype=f64)
-    V = Tf[:, None] ** powers  # (n_fit, n_pow)
-    checks = (T, torch.full_like(T, T_EPS), torch.full_like(T, T_max))
-    B, n_fit = T.shape[0], len(Tf)
+    powers, pinv = _laurent_basis(s)
+    n_fit = len(_FIT_T)
+    checks = torch.stack((T, torch.full_like(T, T_EPS), torch.full_like(T, T_max)))  # (3, B)
+    B = T.shape[0]
     # every sample and check in one completion call (the batch repeated: one call costs as much as a few)
-    Ts = torch.cat([torch.full_like(T, float(t)) for t in Tf] + list(checks))
-    values = a0_exact(Ts, torch.arange(B).repeat(n_fit + len(checks))).reshape((n_fit + len(checks), B) + (6, -1))
-    samples = values[:n_fit]  # (n_fit, B, 6, n+1)
-    A = torch.linalg.lstsq(V, samples.reshape(n_fit, -1)).solution.reshape((len(powers),) + samples.shape[1:])
+    Ts = torch.cat((torch.tensor(_FIT_T, dtype=T.dtype).repeat_interleave(B), checks.flatten()))
+    values = a0_exact(Ts, torch.arange(B).repeat(n_fit + 3)).reshape((n_fit + 3, B) + (6, -1))
+    A = torch.einsum("pf,fbij->pbij", pinv, values[:n_fit])  # the least-squares fit, (P, B, 6, n+1)
 
     def a0_fit(Tv: Tensor, idx: Tensor | None = None) -> Tensor:
         Ai = A if idx is None else A[:, idx]
         return torch.einsum("pb,pbij->bij", Tv[None, :] ** powers[:, None], Ai)
 
-    for Tv, exact in zip(checks, values[n_fit:]):
-        scale = exact.abs().amax().clamp_min(1.0)
-        if not bool(((a0_fit(Tv) - exact).abs().amax() <= 1e-9 * scale)):
-            return a0_exact
+    exact = values[n_fit:]  # (3, B, 6, n+1): the checks, all at once
+    fit = torch.einsum("pkb,pbij->kbij", checks[None] ** powers[:, None, None], A)
+    scale = exact.flatten(1).abs().amax(1).clamp_min(1.0)
+    if not bool(((fit - exact).flatten(1).abs().amax(1) <= 1e-9 * scale).all()):
+        return a0_exact
     a0_fit.exact = a0_exact
     a0_fit.laurent = (powers, A)  # (P,), (P, B, 6, n+1): what the compiled polish evaluates
     return a0_fit
@@ -299,8 +307,9 @@ def _refine(gen, out: dict, bd: Boundary, W: Tensor, tol: float, max_iter: int, 
     Returns:
         ``(RefineResult, T)``: T (B,) float64 the (possibly changed) durations.
     """
+    # the goal as is: the polish and the pose refinement re-orthonormalise it themselves
     a0, a0_of, M, c64, T64, g_rel = _completion64(gen, out, bd, fit_T=free_T and polish_iterations > 0,
-                                                  reorthonormalize=polish_iterations > 0)
+                                                  reorthonormalize=False)
     W64 = metrics.regularize(W.to(torch.float64))  # a float32 metric is symmetric only to float32 rounding
     e0 = None
     if polish_iterations > 0:

@@ -232,7 +232,9 @@ class _PolishProblem:
         self.L = torch.linalg.cholesky(W)
         self.gamma = christoffel(W)
         self.Winv = metric_inverse(W)
-        self.g_inv = se3.inverse(g_target)
+        # the goal re-orthonormalised (a float32 goal is a rotation only to float32), as the pose
+        # refinement does
+        self.g_inv = se3.inverse(se3.exp(se3.log(g_target, check=False)))
         self.grid = jacobian_grid(M, n_steps)
         self.dyn, self.w_dyn = None, None
 
@@ -319,7 +321,8 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
         M: (n_c, n+1) linear map, ``a = a0 + c @ M``.
         c0: (B, 6, n_c) start (the network's prediction).
         T: (B,) durations [s] (fixed).
-        g_target: (B, 4, 4) goal poses (relative to the start).
+        g_target: (B, 4, 4) goal poses (relative to the start), re-orthonormalised here
+            (``exp(log(.))``).
         W: (B, 6, 6) metrics.
         s: order of the energy.
         n_steps: Magnus-4 steps of the pose constraint.
@@ -348,7 +351,7 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     if limits is not None and (not (dyn_weight > 0 and math.isfinite(dyn_weight)) or int(dyn_points) < 1):
         raise ValueError(f"dyn_weight must be > 0 and dyn_points >= 1, got {dyn_weight!r}, {dyn_points!r}")
     if _kernels.serves(a0, M, c0, T, g_target, W) and (a0_of_T is None or hasattr(a0_of_T, "laurent")):
-        return _compiled(a0, M, c0, T, g_target, W, s, n_steps, [limits], iterations, mu0, a0_of_T, alpha_t,
+        return _compiled(a0, M, c0, T, g_target, W, s, n_steps, [limits], [int(iterations)], mu0, a0_of_T, alpha_t,
                          T_bounds, rtol, dyn_weight, dyn_points)
     prob = _PolishProblem(a0, M, g_target, W, s, n_steps, a0_of_T, alpha_t)
     B, f64 = c0.shape[0], torch.float64
@@ -449,47 +452,51 @@ def _static_arrays(M: Tensor, s: int, n_steps: int, limits, dyn_points: int) -> 
 
 
 def _problem_arrays(W: Tensor, g_target: Tensor) -> tuple:
-    """Per-problem float64 arrays of the compiled polish: W, W^-1, its Cholesky factor, the
-    Christoffel array and the inverse goals."""
+    """Per-problem float64 arrays of the compiled polish: the goals, W, W^-1, its Cholesky factor
+    and the Christoffel array."""
     import numpy as np
 
     f64 = torch.float64
     W = W.detach().to(f64)
     Wn = W.numpy()
-    gi = se3.inverse(g_target.detach().to(f64)).numpy()
+    gi = g_target.detach().to(f64).numpy()
     return tuple(np.ascontiguousarray(x) for x in (gi, Wn, np.linalg.inv(Wn), np.linalg.cholesky(Wn),
                                                      christoffel(W).numpy()))
 
 
 def polish_phases(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor, W: Tensor, s: int,
-                  n_steps: int, phases, *, iterations: int = 4, mu0: float = 1e-6, a0_of_T=None,
+                  n_steps: int, phases, *, iterations: int | tuple[int, ...] = 4, mu0: float = 1e-6, a0_of_T=None,
                   alpha_t: float = 0.0, T_bounds: tuple[float, float] = (T_EPS, T_MAX), rtol: float = 0.0,
                   dyn_weight: float = DYN_WEIGHT, dyn_points: int = DYN_POINTS) -> PolishResult:
     """:func:`polish_energy` once per entry of ``phases`` (each ``None`` or the :class:`~se3gym.problem.Limits`
     of that phase), each phase from the last one's result (``a0`` follows a free T exactly).
 
     The compiled kernel runs all phases in one pass per problem (:mod:`._polish_kernel`; every
-    limited phase must have the same limits). ``iterations`` are each phase's; the result's
+    limited phase must have the same limits). ``iterations``: each phase's budget, or one per phase; the result's
     ``iterations`` are summed over the phases, ``initial_energy`` is the first phase's start,
     ``initial_pose_error`` the start's ``|r|_W^2``.
     """
     phases = list(phases)
     if not phases:
         raise ValueError("phases must name at least one phase (None or Limits)")
+    budgets = [iterations] * len(phases) if isinstance(iterations, int) else list(iterations)
+    if len(budgets) != len(phases) or any(not isinstance(k, int) or isinstance(k, bool) or k < 0 for k in budgets):
+        raise ValueError(f"iterations must be an int >= 0 or one per phase, got {iterations!r} for {len(phases)} phases")
     limited = [p for p in phases if p is not None]
     if any(p != limited[0] for p in limited):
         raise ValueError(f"every limited phase must have the same limits, got {limited!r}")
     if limited and (not (dyn_weight > 0 and math.isfinite(dyn_weight)) or int(dyn_points) < 1):
         raise ValueError(f"dyn_weight must be > 0 and dyn_points >= 1, got {dyn_weight!r}, {dyn_points!r}")
     if _kernels.serves(a0, M, c0, T, g_target, W) and (a0_of_T is None or hasattr(a0_of_T, "laurent")):
-        return _compiled(a0, M, c0, T, g_target, W, s, n_steps, phases, iterations, mu0, a0_of_T, alpha_t,
+        return _compiled(a0, M, c0, T, g_target, W, s, n_steps, phases, budgets, mu0, a0_of_T, alpha_t,
                          T_bounds, rtol, dyn_weight, dyn_points)
     from se3gym.trajectory import pose_error
 
-    e0 = pose_error(TwistPolynomial.from_normalized(a0 + c0 @ M, T).end_pose(n_steps), g_target, W)
+    g_ro = se3.exp(se3.log(g_target, check=False))  # as the polish sees it
+    e0 = pose_error(TwistPolynomial.from_normalized(a0 + c0 @ M, T).end_pose(n_steps), g_ro, W)
     c, Tv, iters, first = c0, T, None, None
-    for limits in phases:
-        pol = polish_energy(a0, M, c, Tv, g_target, W, s, n_steps, iterations=iterations, mu0=mu0,
+    for limits, budget in zip(phases, budgets):
+        pol = polish_energy(a0, M, c, Tv, g_target, W, s, n_steps, iterations=budget, mu0=mu0,
                             a0_of_T=a0_of_T, alpha_t=alpha_t, T_bounds=T_bounds, rtol=rtol, limits=limits,
                             dyn_weight=dyn_weight, dyn_points=dyn_points)
         c, iters = pol.c, pol.iterations if iters is None else iters + pol.iterations
@@ -526,7 +533,7 @@ def _compiled(a0, M, c0, T, g_target, W, s, n_steps, phases, iterations, mu0, a0
     _kernels.run(polish_kernel, B, np.ascontiguousarray(A.numpy()), powers.numpy(), Mn, c, Tn, gi, Wn, Winv, L,
                  gamma, PkT, PMkT, sw, Pd, PMd, bounds, VT, wphi, int(s), a0_of_T is not None, float(alpha_t),
                  _PolishProblem.h_t, flags, float(dyn_weight), math.log(T_bounds[0]), math.log(T_bounds[1]),
-                 int(iterations), float(mu0), float(rtol), E_OK, MU_MIN, MU_MAX, MU_CONVERGED,
+                 np.array(iterations, dtype=np.int64), float(mu0), float(rtol), E_OK, MU_MIN, MU_MAX, MU_CONVERGED,
                  c_out, T_out, J_out, J0_out, E0_out, iters)
     T_new = torch.from_numpy(T_out) if a0_of_T is not None else T.detach().to(f64).clone()
     return PolishResult(c=torch.from_numpy(c_out), energy=torch.from_numpy(J_out),

@@ -23,7 +23,8 @@ def test_bench_runs_on_a_tiny_checkpoint(tmp_path):
     res = json.loads((tmp_path / "generator.json").read_text())
     import math
 
-    for key in ("batch_plan_integrate_ms", "single_plan_ms", "batch_plan_integrate_torch_ms"):
+    for key in ("batch_plan_integrate_ms", "single_plan_ms", "batch_plan_integrate_torch_ms", "batch_fast_ms",
+                "batch_fast_torch_ms", "single_fast_ms", "single_fast_torch_ms"):
         assert math.isfinite(res[key]) and res[key] > 0, key  # a time, measured
     for key in ("batch_refine_extra_ms", "batch_refine_tol1e-6_extra_ms", "batch_energy_refine_extra_ms",
                 "single_energy_refine_extra_ms", "single_refine_extra_ms"):
@@ -31,6 +32,8 @@ def test_bench_runs_on_a_tiny_checkpoint(tmp_path):
     # the figures agree with each other: ratio of the differences, mean <= max, the batch given
     torch_extra, extra6 = res["batch_refine_tol1e-6_extra_torch_ms"], res["batch_refine_tol1e-6_extra_ms"]
     assert res["refine_tol1e-6_speedup_compiled_vs_torch"] == pytest.approx(torch_extra / extra6, rel=1e-9)
+    assert res["fast_speedup_compiled_vs_torch_single"] == pytest.approx(
+        res["single_fast_torch_ms"] / res["single_fast_ms"], rel=1e-9)
     assert res["batch"] == 8 and isinstance(res["refine_iterations_max"], int)
     assert 1 <= res["refine_iterations_mean"] <= res["refine_iterations_max"] <= 20  # the untrained plans need it
     assert res["raw_pose_error_mean"] > 1e-4  # ... and start far from the goal
