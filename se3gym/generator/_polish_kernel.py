@@ -8,11 +8,14 @@ the normal equations), the pose residual by the Magnus-4 sweep and its linearise
 (:mod:`se3gym.generator._refine_kernel`'s factors), with a free duration the ``log T`` column by
 central differences through the Laurent form of the completion (``a0(T) = sum_p T^p A_p``) and the
 time residual ``sqrt(alpha_t T)``; the damped KKT step, the second-order correction, the exact-penalty
-merit, the best iterate near the pose constraint and the stopping rule as there. The normal matrix
-``J^T J`` is summed in the transposed layout with reassociated (SIMD) sums and the KKT system solved
-by Gaussian elimination with partial pivoting, both without BLAS: an OpenBLAS call from here
-waits on torch's OpenMP workers, which spin on the other core for about a millisecond after every
-parallel torch operation (measured: a polish phase 5x slower right after a matmul).
+merit, the best iterate near the pose constraint and the stopping rule as there. After a rejected
+step the iterate is unchanged, so its linearisation is kept and only the damping changes (the torch
+loop recomputes the same numbers). The normal matrix ``J^T J`` is summed in the transposed layout
+with reassociated (SIMD) sums and the KKT system solved by its Schur complement on a Cholesky
+factor (Gaussian elimination of the whole system where the factor fails), both without BLAS: an
+OpenBLAS call from here waits on torch's OpenMP workers, which spin on the other core for about a
+millisecond after every parallel torch operation (measured: a polish phase 5x slower right after a
+matmul).
 
 Why a second home for the formulas (STYLE: one implementation per formula, except where torch's
 per-call cost rules it out): one polish iteration is ~60 torch operations, ~7 ms for one problem
@@ -393,15 +396,16 @@ def polish_kernel(A, powers, M, c, T, goal, W, Winv, L, gamma, PkT, PMkT, sw, Pd
                   e_floor, mu_min, mu_max, mu_conv, c_out, T_out, J_out, J0_out, E0_out, iters_out, lo, hi):
     """Polish problems ``[lo, hi)``: A (B, P, 6, n+1) the completion at ``c = 0`` as a Laurent
     polynomial in T (``powers`` (P,); one power 0 for a fixed T), M (n_c, n+1), c (B, 6, n_c) start,
-    T (B,), goal (B, 4, 4) goal poses (re-orthonormalised here, as ``exp(log(goal))``), W/Winv/L (B, 6, 6) metrics, their inverses and Cholesky
-    factors, gamma (B, 6, 6, 6) Christoffel arrays, PkT (s, n+1, Q) / PMkT (s, n_c, Q) node powers'
-    derivatives (and times ``M^T``), node axis last, sw (Q,) square-root weights, Pd (orders, Mp, n+1) / PMd the
-    limit grid's, bounds (orders, 2), VT (n+1, 2 N) Magnus node powers, wphi (N + 1, n_c) the
-    Simpson-weighted free basis on the grid, ``h_t`` the central-difference step in log T,
-    ``phases`` (n_phases,) int: one polish per entry, each from the last one's result, with the
-    limit penalty where the entry is 1, ``iterations`` (n_phases,) int its step budgets. Writes the returned iterate into c_out / T_out, its
-    objective into J_out (the last phase's), the start's objective and pose error into J0_out /
-    E0_out (the first phase's) and the accepted steps of all phases into iters_out."""
+    T (B,), goal (B, 4, 4) goal poses (re-orthonormalised here, as ``exp(log(goal))``), W/Winv/L
+    (B, 6, 6) metrics, their inverses and Cholesky factors, gamma (B, 6, 6, 6) Christoffel arrays,
+    PkT (s, n+1, Q) / PMkT (s, n_c, Q) the node powers' derivatives (and times ``M^T``), node axis
+    last, sw (Q,) square-root weights, Pd (orders, Mp, n+1) / PMd the limit grid's, bounds
+    (orders, 2), VT (n+1, 2 N) Magnus node powers, wphi (N + 1, n_c) the Simpson-weighted free basis
+    on the grid, ``h_t`` the central-difference step in log T, ``phases`` (n_phases,) int: one
+    polish per entry, each from the last one's result, with the limit penalty where the entry is 1,
+    ``iterations`` (n_phases,) int their step budgets. Writes the returned iterate into c_out /
+    T_out, its objective into J_out (the last phase's), the start's objective and pose error into
+    J0_out / E0_out (the first phase's) and the accepted steps of all phases into iters_out."""
     nc, n1 = M.shape
     nv = 6 * nc
     nx = nv + (1 if free else 0)

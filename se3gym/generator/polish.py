@@ -76,6 +76,19 @@ class PolishResult:
     initial_pose_error: Tensor | None = None
 
 
+def _node_derivatives(nodes: Tensor, n1: int, orders: int) -> Tensor:
+    """(orders, Q, n+1) ``d^k/du^k u^j`` (k < orders, j <= n) at the points ``nodes`` (Q,) of [0, 1]."""
+    k = torch.arange(n1, dtype=nodes.dtype)
+    out = []
+    for order in range(orders):
+        falling = torch.ones(n1, dtype=nodes.dtype)
+        for m in range(order):
+            falling = falling * (k - m)
+        pw = torch.where(k >= order, nodes[:, None] ** (k - order).clamp_min(0), torch.zeros((), dtype=nodes.dtype))
+        out.append(pw * falling)
+    return torch.stack(out) if out else torch.zeros(0, nodes.shape[0], n1, dtype=nodes.dtype)
+
+
 class DynPenalty:
     """The dynamic-limit excess as least-squares residuals: ``sqrt(w / M) relu(|x| / bound - 1)``
     for ``x`` the angular and linear parts of ``xi^(i)(t_k)``, i = 0..s-2, at ``t_k = k T / M``;
@@ -89,13 +102,7 @@ class DynPenalty:
     def __init__(self, limits, s: int, n1: int, M: int = DYN_POINTS, dtype: torch.dtype = torch.float64):
         self.orders = list(range(min(s - 1, 2)))
         tau = torch.arange(1, M + 1, dtype=dtype) / M
-        k = torch.arange(n1, dtype=dtype)
-        self.P = []  # (M, n+1): d^i/dtau^i of tau^j
-        for i in self.orders:
-            falling = torch.ones(n1, dtype=dtype)
-            for m in range(i):
-                falling = falling * (k - m)
-            self.P.append(torch.where(k >= i, tau[:, None] ** (k - i).clamp_min(0), torch.zeros(())) * falling)
+        self.P = list(_node_derivatives(tau, n1, len(self.orders)))  # (M, n+1) each: d^i/dtau^i of tau^j
         self.bounds = torch.tensor([limits.bounds(i) for i in self.orders], dtype=dtype)  # (orders, 2)
         self.M = M
 
@@ -197,17 +204,12 @@ def residual_jacobian(a: Tensor, T: Tensor, L: Tensor, s: int, M: Tensor, nodes:
         else:
             D = V[2] + nab(V[1], V[0]) + torch.einsum("bqik,bqk->bqi", G0, V[1] + D1)
             coef = [H(V[1]) + G(V[1]) + H(D1) + G0 @ H0 + G0 @ G0, H0 + 2.0 * G0, eye.expand(G0.shape)]
-    n1 = M.shape[1]
-    k = torch.arange(n1, dtype=a.dtype)
+    powers = _node_derivatives(nodes, M.shape[1], len(coef))  # (orders, Q, n+1)
     scale = sw[None, :] * T[:, None].sqrt()  # (b, Q)
     LT = L.transpose(-1, -2)[:, None]  # (b, 1, 6, 6)
     A, Phi = [], []
     for order, Ao in enumerate(coef):  # Ao (b, Q, 6, 6) acts on d^order V / dt^order
-        falling = torch.ones(n1, dtype=a.dtype)
-        for m in range(order):
-            falling = falling * (k - m)
-        pw = torch.where(k >= order, nodes[:, None] ** (k - order).clamp_min(0), torch.zeros(()))  # (Q, n+1)
-        Phi.append((pw * falling) @ M.T / T[:, None, None] ** order)  # (b, Q, n_c)
+        Phi.append(powers[order] @ M.T / T[:, None, None] ** order)  # (b, Q, n_c)
         A.append(LT @ Ao)
     J = torch.einsum("rbqoi,rbqn->bqoin", torch.stack(A), torch.stack(Phi)) * scale[..., None, None, None]
     R = (LT @ D.unsqueeze(-1)).squeeze(-1) * scale[..., None]  # (b, Q, 6)
@@ -403,19 +405,6 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     return PolishResult(c=best_c, energy=best_J, initial_energy=J0, iterations=iters, T=best_T)
 
 
-def _node_derivatives(nodes: Tensor, n1: int, orders: int) -> Tensor:
-    """(orders, Q, n+1) ``d^k/du^k u^j`` at the nodes (the rows of :func:`residual_jacobian`'s ``Phi``)."""
-    k = torch.arange(n1, dtype=nodes.dtype)
-    out = []
-    for order in range(orders):
-        falling = torch.ones(n1, dtype=nodes.dtype)
-        for m in range(order):
-            falling = falling * (k - m)
-        out.append(torch.where(k >= order, nodes[:, None] ** (k - order).clamp_min(0), torch.zeros((), dtype=nodes.dtype))
-                   * falling)
-    return torch.stack(out)
-
-
 _STATIC: dict = {}  # the compiled polish's per-model arrays, by (M, s, n_steps, limits, points)
 
 
@@ -480,8 +469,10 @@ def polish_phases(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     if not phases:
         raise ValueError("phases must name at least one phase (None or Limits)")
     budgets = [iterations] * len(phases) if isinstance(iterations, int) else list(iterations)
-    if len(budgets) != len(phases) or any(not isinstance(k, int) or isinstance(k, bool) or k < 0 for k in budgets):
-        raise ValueError(f"iterations must be an int >= 0 or one per phase, got {iterations!r} for {len(phases)} phases")
+    if len(budgets) != len(phases) or any(not isinstance(k, int) or isinstance(k, bool) or k < 0
+                                          for k in budgets):
+        raise ValueError(f"iterations must be an int >= 0 or one per phase, got {iterations!r} "
+                         f"for {len(phases)} phases")
     limited = [p for p in phases if p is not None]
     if any(p != limited[0] for p in limited):
         raise ValueError(f"every limited phase must have the same limits, got {limited!r}")
