@@ -30,8 +30,8 @@ import math
 
 import numpy as np
 
-from se3gym.generator._refine_kernel import _linearize
-from se3gym.trajectory._kernels import N_PLANES, exp_into, grid_into, log_into, njit, solve_into, twists_into
+from se3gym.generator._refine_kernel import _linearize, end_residual, goal_inverse
+from se3gym.trajectory._kernels import N_PLANES, grid_into, njit, solve_into, twists_into
 
 try:  # sums may be reassociated (SIMD): 2-3x faster reductions, rounding-level differences only
     import numba
@@ -165,17 +165,20 @@ def _pose(a, T, VT, ginv, W, X, P, G, gT, r):
     returns ``max(|r|_W^2, 0)``."""
     twists_into(a, VT, X)
     grid_into(X, T, 1, G, P)
-    Q = G.shape[0] - 1
-    for i in range(3):
-        for j in range(4):
-            gT[i, j] = ginv[i, 0] * G[Q, 0, j] + ginv[i, 1] * G[Q, 1, j] + ginv[i, 2] * G[Q, 2, j] \
-                + (ginv[i, 3] if j == 3 else 0.0)
-    log_into(gT, r)
-    e = 0.0
-    for i in range(6):
-        for j in range(6):
-            e += r[i] * W[i, j] * r[j]
-    return max(e, 0.0)
+    return max(end_residual(G, ginv, W, gT, r), 0.0)
+
+
+@njit
+def _objective(A, powers, T, c, M, a, L, gamma, PkT, sw, s, V, R, tmp, with_dyn, Pd, bounds, wsc, ne, free, alpha_t):
+    """The polish's objective at ``(c, T)``: ``a`` the completed plan, the energy residuals (and the
+    limit excess with ``with_dyn``) into ``R``, node twists into ``V``; plus ``alpha_t T`` when T is free."""
+    _coefficients(A, powers, T, c, M, a)
+    J = _energy_residuals(a, T, L, gamma, PkT, sw, s, V, R, tmp)
+    if with_dyn:
+        J += _dyn_residuals(a, T, Pd, bounds, wsc, R, ne)
+    if free:
+        J += alpha_t * T
+    return J
 
 
 @njit_sum
@@ -460,14 +463,7 @@ def polish_kernel(A, powers, M, c, T, goal, W, Winv, L, gamma, PkT, PMkT, sw, Pd
     y = np.empty((6, 1))
     for b in range(lo, hi):
         Ab, Wb, Lb, gb = A[b], W[b], L[b], gamma[b]
-        log_into(goal[b], r)  # the goal re-orthonormalised (a float32 goal is a rotation only to float32)
-        exp_into(r[0], r[1], r[2], r[3], r[4], r[5], gT)
-        for i in range(3):  # goal^-1 = [[R^T, -R^T d], [0, 1]]
-            for j in range(3):
-                gib[i, j] = gT[j, i]
-        for i in range(3):
-            gib[i, 3] = -(gib[i, 0] * gT[0, 3] + gib[i, 1] * gT[1, 3] + gib[i, 2] * gT[2, 3])
-        gib[3, 3] = 1.0
+        goal_inverse(goal[b], r, gT, gib)
         for i in range(6):
             for l in range(nc):
                 ci[i, l] = c[b, i, l]
@@ -484,12 +480,8 @@ def polish_kernel(A, powers, M, c, T, goal, W, Winv, L, gamma, PkT, PMkT, sw, Pd
                 wsc = math.sqrt(dyn_weight * max(o0, 1e-12) / Pd.shape[1])
 
             # objective and pose error of the start
-            _coefficients(Ab, powers, Ti, ci, M, a)
-            Jc = _energy_residuals(a, Ti, Lb, gb, PkT, sw, s, V, R, tmp)
-            if with_dyn:
-                Jc += _dyn_residuals(a, Ti, Pd, bounds, wsc, R, ne)
-            if free:
-                Jc += alpha_t * Ti
+            Jc = _objective(Ab, powers, Ti, ci, M, a, Lb, gb, PkT, sw, s, V, R, tmp, with_dyn, Pd, bounds, wsc, ne,
+                            free, alpha_t)
             ec = _pose(a, Ti, VT, gib, Wb, X, P, G, gT, r)
             if ph == 0:
                 J0_out[b] = Jc
@@ -608,12 +600,8 @@ def polish_kernel(A, powers, M, c, T, goal, W, Winv, L, gamma, PkT, PMkT, sw, Pd
                         for p in range(6):
                             acc += Jp[p, k] * y[p, 0]
                         cand[i, l] -= acc
-                _coefficients(Ab, powers, T_c, cand, M, a)
-                J_new = _energy_residuals(a, T_c, Lb, gb, PkT, sw, s, V, Rp, tmp)
-                if with_dyn:
-                    J_new += _dyn_residuals(a, T_c, Pd, bounds, wsc, Rp, ne)
-                if free:
-                    J_new += alpha_t * T_c
+                J_new = _objective(Ab, powers, T_c, cand, M, a, Lb, gb, PkT, sw, s, V, Rp, tmp, with_dyn, Pd, bounds,
+                                   wsc, ne, free, alpha_t)
                 e_new = _pose(a, T_c, VT, gib, Wb, X, P, G, gT, rp)
                 m_new = J_new + rho * math.sqrt(e_new)
                 ok = math.isfinite(m_new) and m_new < m_old

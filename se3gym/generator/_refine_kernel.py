@@ -29,6 +29,12 @@ def _residual(X0, MV, cb, T, every, ginv, W, G, X, P, gT, r):
             for k in range(N2):
                 X[i, k] += cil * MV[l, k]
     grid_into(X, T, every, G, P)
+    return end_residual(G, ginv, W, gT, r)
+
+
+@njit
+def end_residual(G, ginv, W, gT, r):
+    """``r = log(ginv G_T)`` of the last grid pose of ``G``; returns ``|r|_W^2``."""
     Q = G.shape[0] - 1
     for i in range(3):
         for j in range(4):
@@ -40,6 +46,22 @@ def _residual(X0, MV, cb, T, every, ginv, W, G, X, P, gT, r):
         for j in range(6):
             e += r[i] * W[i, j] * r[j]
     return e
+
+
+@njit
+def goal_inverse(goal, z, g, ginv):
+    """``ginv = exp(log(goal))^-1``: the goal re-orthonormalised (a float32 goal is a rotation only to
+    float32), then inverted as ``[[R^T, -R^T d], [0, 1]]``; ``z`` (6,), ``g`` (4, 4) scratch."""
+    log_into(goal, z)
+    exp_into(z[0], z[1], z[2], z[3], z[4], z[5], g)
+    for i in range(3):
+        for j in range(3):
+            ginv[i, j] = g[j, i]
+    for i in range(3):
+        ginv[i, 3] = -(ginv[i, 0] * g[0, 3] + ginv[i, 1] * g[1, 3] + ginv[i, 2] * g[2, 3])
+    for j in range(3):
+        ginv[3, j] = 0.0
+    ginv[3, 3] = 1.0
 
 
 @njit
@@ -153,14 +175,7 @@ def gauss_newton_kernel(a0, MV, c, T, goal, W, VT, every, wphi, tol, max_iter, m
     scratch = np.empty((8, 3, 3))
     for b in range(lo, hi):
         cb = c[b]
-        log_into(goal[b], z)  # the goal re-orthonormalised (a float32 goal is a rotation only to float32)
-        exp_into(z[0], z[1], z[2], z[3], z[4], z[5], gT)
-        for i in range(3):  # goal^-1 = [[R^T, -R^T d], [0, 1]]
-            for j in range(3):
-                ginv[i, j] = gT[j, i]
-        for i in range(3):
-            ginv[i, 3] = -(ginv[i, 0] * gT[0, 3] + ginv[i, 1] * gT[1, 3] + ginv[i, 2] * gT[2, 3])
-        ginv[3, 3] = 1.0
+        goal_inverse(goal[b], z, gT, ginv)
         for i in range(6):
             for j in range(6):
                 Wc[i, j] = W[b, i, j]
