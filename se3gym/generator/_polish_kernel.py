@@ -627,7 +627,8 @@ def polish_kernel(A, powers, M, c, T, goal, W, Winv, L, gamma, PkT, PMkT, sw, Pd
                 mu = min(mu_max, max(mu_min, mu))
                 if rtol > 0.0:
                     small = ok and mui <= mu_conv and e_new <= e_ok and (m_old - m_new <= rtol * abs(m_new))
-                    stuck = (not ok) and (mui >= mu_max or abs(m_new - m_old) <= rtol * abs(m_old))
+                    flat = ec <= e_ok and abs(m_new - m_old) <= rtol * abs(m_old)
+                    stuck = (not ok) and (mui >= mu_max or flat)
                     if small or stuck:
                         break
             ci[:, :] = best_c  # the next phase starts from this one's result

@@ -31,6 +31,7 @@ plans even closer to the limits but stalled the iteration further from the optim
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 
 import torch
@@ -338,8 +339,8 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
         T_bounds: ``(T_min, T_max)`` [s] of a free T.
         rtol: a problem stops once an undamped step (relative damping <= :data:`MU_CONVERGED`) near
             the pose constraint lowers its merit by less than ``rtol`` relative, once a rejected
-            candidate's merit is within ``rtol`` of the current one (the rounding floor: more damping
-            would only shrink the steps), or once no step is accepted at the largest damping; the
+            candidate's merit is within ``rtol`` of the current one near the pose constraint (more
+            damping would only shrink the steps), or once no step is accepted at the largest damping; the
             others go on (only the active problems are computed). 0: every problem runs
             ``iterations`` steps unless stuck.
         limits: dynamic limits (:class:`~se3gym.problem.Limits`) to respect, as the penalty
@@ -352,6 +353,7 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     lo, hi = math.log(T_bounds[0]), math.log(T_bounds[1])
     if limits is not None and (not (dyn_weight > 0 and math.isfinite(dyn_weight)) or int(dyn_points) < 1):
         raise ValueError(f"dyn_weight must be > 0 and dyn_points >= 1, got {dyn_weight!r}, {dyn_points!r}")
+    _check_shapes(a0, M, c0, T, g_target, W, a0_of_T)
     if _kernels.serves(a0, M, c0, T, g_target, W) and (a0_of_T is None or hasattr(a0_of_T, "laurent")):
         return _compiled(a0, M, c0, T, g_target, W, s, n_steps, [limits], [int(iterations)], mu0, a0_of_T, alpha_t,
                          T_bounds, rtol, dyn_weight, dyn_points)
@@ -398,11 +400,26 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
         iters[idx] += ok.long()
         if rtol > 0:
             small = ok & (mui <= MU_CONVERGED) & (e_new <= e_ok[idx]) & (m_old - m_new <= rtol * m_new.abs())
-            # stuck: no step at the largest damping, or a rejected candidate within rtol of the merit
-            # (the iteration is at the merit's rounding floor: more damping only shrinks the steps)
-            stuck = ~ok & ((mui >= MU_MAX) | ((m_new - m_old).abs() <= rtol * m_old.abs()))
+            # stuck: no step at the largest damping, or, near the pose constraint, a rejected candidate
+            # within rtol of the merit (no progress the stopping rule would count is left: more damping
+            # only shrinks the steps; before, a converged problem spent its budget raising the damping)
+            flat = (e[idx] <= e_ok[idx]) & ((m_new - m_old).abs() <= rtol * m_old.abs())
+            stuck = ~ok & ((mui >= MU_MAX) | flat)
             active[idx] = ~(small | stuck)
     return PolishResult(c=best_c, energy=best_J, initial_energy=J0, iterations=iters, T=best_T)
+
+
+def _check_shapes(a0, M, c0, T, g_target, W, a0_of_T) -> None:
+    """The polish's arrays agree (the compiled kernel trusts them): ``ValueError`` naming the first that does not."""
+    n_c, n1 = M.shape
+    B = c0.shape[0]
+    want = {"c0": (c0, (B, 6, n_c)), "a0": (a0, (B, 6, n1)), "T": (T, (B,)), "g_target": (g_target, (B, 4, 4)),
+            "W": (W, (B, 6, 6))}
+    if a0_of_T is not None and hasattr(a0_of_T, "laurent"):
+        want["a0_of_T's Laurent coefficients"] = (a0_of_T.laurent[1], (len(a0_of_T.laurent[0]), B, 6, n1))
+    for name, (x, shape) in want.items():
+        if tuple(x.shape) != shape:
+            raise ValueError(f"{name} must have shape {shape} (batch {B}, M {tuple(M.shape)}), got {tuple(x.shape)}")
 
 
 _STATIC: dict = {}  # the compiled polish's per-model arrays, by (M, s, n_steps, limits, points)
@@ -415,7 +432,7 @@ def _static_arrays(M: Tensor, s: int, n_steps: int, limits, dyn_points: int) -> 
     import numpy as np
 
     f64 = torch.float64
-    M = M.detach().to(f64).cpu()
+    M = M.detach().to(f64).cpu().clone()  # a copy: the cache must not see a caller's later in-place change
     key = (M.numpy().tobytes(), tuple(M.shape), int(s), int(n_steps), None if limits is None else repr(limits),
            int(dyn_points))
     hit = _STATIC.get(key)
@@ -468,18 +485,19 @@ def polish_phases(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     phases = list(phases)
     if not phases:
         raise ValueError("phases must name at least one phase (None or Limits)")
-    budgets = [iterations] * len(phases) if isinstance(iterations, int) else list(iterations)
-    if len(budgets) != len(phases) or any(not isinstance(k, int) or isinstance(k, bool) or k < 0
+    budgets = [iterations] * len(phases) if isinstance(iterations, numbers.Integral) else list(iterations)
+    if len(budgets) != len(phases) or any(not isinstance(k, numbers.Integral) or isinstance(k, bool) or k < 0
                                           for k in budgets):
         raise ValueError(f"iterations must be an int >= 0 or one per phase, got {iterations!r} "
                          f"for {len(phases)} phases")
+    _check_shapes(a0, M, c0, T, g_target, W, a0_of_T)
     limited = [p for p in phases if p is not None]
     if any(p != limited[0] for p in limited):
         raise ValueError(f"every limited phase must have the same limits, got {limited!r}")
     if limited and (not (dyn_weight > 0 and math.isfinite(dyn_weight)) or int(dyn_points) < 1):
         raise ValueError(f"dyn_weight must be > 0 and dyn_points >= 1, got {dyn_weight!r}, {dyn_points!r}")
     if _kernels.serves(a0, M, c0, T, g_target, W) and (a0_of_T is None or hasattr(a0_of_T, "laurent")):
-        return _compiled(a0, M, c0, T, g_target, W, s, n_steps, phases, budgets, mu0, a0_of_T, alpha_t,
+        return _compiled(a0, M, c0, T, g_target, W, s, n_steps, phases, [int(k) for k in budgets], mu0, a0_of_T, alpha_t,
                          T_bounds, rtol, dyn_weight, dyn_points)
     from se3gym.trajectory import pose_error
 

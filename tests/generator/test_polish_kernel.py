@@ -107,8 +107,27 @@ def test_phases_equal_the_polishes_one_after_another(model):
         torch.testing.assert_close(both.T, second.T, rtol=0, atol=0)
         assert both.iterations.tolist() == (first.iterations + second.iterations).tolist()
         torch.testing.assert_close(both.initial_energy, first.initial_energy, rtol=1e-12, atol=0)
-        e0 = both.initial_pose_error
-        assert e0 is not None and e0.shape == (3,) and bool((e0 > 0).all())
+        # the start's pose error, as the pose refinement measures it (the goal re-orthonormalised)
+        from se3gym.geometry import se3
+        from se3gym.trajectory import pose_error
+
+        g_ro = se3.exp(se3.log(g, check=False))
+        start = TwistPolynomial.from_normalized(a0 + c @ M, T).end_pose(64)
+        torch.testing.assert_close(both.initial_pose_error, pose_error(start, g_ro, ps.W), rtol=1e-8, atol=1e-15)
+
+
+def test_per_phase_budgets(model):
+    ps = problems("WCB", "RM", 3, seed=8)
+    a0, a0_of, M, c, T, g = _setup(model, ps, fit_T=True)
+    kw = dict(a0_of_T=a0_of, alpha_t=50.0)
+    for backend in ("torch", "compiled"):
+        with _kernels.use_backend(backend):
+            split = polish_phases(a0, M, c, T, g, ps.W, 3, 64, (None, model.cfg.limits), iterations=(3, 1), **kw)
+            first = polish_energy(a0, M, c, T, g, ps.W, 3, 64, iterations=3, **kw)
+            only = polish_phases(a0, M, c, T, g, ps.W, 3, 64, (None, model.cfg.limits), iterations=(3, 0), **kw)
+        assert bool((split.iterations <= 4).all()) and bool((split.iterations > first.iterations).any())
+        torch.testing.assert_close(only.c, first.c, rtol=0, atol=0)  # a zero budget leaves the phase out
+        torch.testing.assert_close(only.T, first.T, rtol=0, atol=0)
 
 
 def test_phases_refuse_bad_input(model):
@@ -121,6 +140,16 @@ def test_phases_refuse_bad_input(model):
         polish_phases(a0, M, c, T, g, ps.W, 3, 64, (model.cfg.limits, other))
     with pytest.raises(ValueError, match="dyn_weight"):
         polish_phases(a0, M, c, T, g, ps.W, 3, 64, (model.cfg.limits,), dyn_weight=-1.0)
+    with pytest.raises(ValueError, match="one per phase"):
+        polish_phases(a0, M, c, T, g, ps.W, 3, 64, (None, model.cfg.limits), iterations=(3,))
+    with pytest.raises(ValueError, match="one per phase"):
+        polish_phases(a0, M, c, T, g, ps.W, 3, 64, (None,), iterations=-1)
+    for backend in ("torch", "compiled"):  # mismatched batches are refused, not read past (the kernel trusts shapes)
+        with _kernels.use_backend(backend):
+            with pytest.raises(ValueError, match=r"W must have shape \(2, 6, 6\)"):
+                polish_energy(a0, M, c, T, g, ps.W[:1], 3, 64)
+            with pytest.raises(ValueError, match="c0 must have shape"):
+                polish_energy(a0, M, c[..., :-1], T, g, ps.W, 3, 64)
 
 
 def test_fast_plans_match_across_backends():
