@@ -159,23 +159,27 @@ def _rel64(bd):
     return Boundary(torch.eye(4, dtype=F64).expand_as(g), g, *(getattr(bd, k).to(F64) for k in ("xi0", "xiT", "dxi0", "dxiT")))
 
 
-def test_problems_that_stop_leave_the_batch_untouched(model):
+@pytest.mark.parametrize("backend", ["torch", "compiled"])  # the torch loop's batch bookkeeping, and the kernel
+def test_problems_that_stop_leave_the_batch_untouched(model, backend):
     """Problems that stop early leave the batch (only the active ones are computed): the result
     follows a permutation of the batch, and a stopped problem does not change with more budget.
     (Batches of different sizes round differently, and the polish amplifies rounding along the
     energy's flat directions, so batch-vs-alone is no exact test.)"""
     from se3gym.generator.data import ProblemSet
 
+    from se3gym.trajectory import _kernels
+
     ps = ProblemSet.cat([problems("W0", "RR", 2, seed=11), problems("WB", "MM", 2, seed=11)])
     bd, a0, M, c, T, g = _setup(model, ps)
     kw = dict(rtol=1e-4)
-    batched = polish_energy(a0, M, c, T, g, ps.W, 3, 64, iterations=40, **kw)
-    its = batched.iterations
-    assert int(its.min()) < int(its.max()) < 40  # they stop at different iterations, before the budget
-    more = polish_energy(a0, M, c, T, g, ps.W, 3, 64, iterations=80, **kw)
+    with _kernels.use_backend(backend):
+        batched = polish_energy(a0, M, c, T, g, ps.W, 3, 64, iterations=40, **kw)
+        its = batched.iterations
+        assert int(its.min()) < int(its.max()) < 40  # they stop at different iterations, before the budget
+        more = polish_energy(a0, M, c, T, g, ps.W, 3, 64, iterations=80, **kw)
+        p = torch.tensor([2, 0, 3, 1])
+        perm = polish_energy(a0[p], M, c[p], T[p], g[p], ps.W[p], 3, 64, iterations=40, **kw)
     torch.testing.assert_close(more.c, batched.c, rtol=0, atol=0)
-    p = torch.tensor([2, 0, 3, 1])
-    perm = polish_energy(a0[p], M, c[p], T[p], g[p], ps.W[p], 3, 64, iterations=40, **kw)
     torch.testing.assert_close(perm.energy, batched.energy[p], rtol=1e-6, atol=0)
     assert perm.iterations.tolist() == its[p].tolist()
 
