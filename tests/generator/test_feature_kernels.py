@@ -11,6 +11,13 @@ from _gen_helpers import problems, tiny_model
 pytestmark = pytest.mark.skipif(not _kernels.AVAILABLE, reason="numba not installed")
 
 
+@pytest.fixture(autouse=True)
+def _compiled_backend():
+    """These tests are about the kernels: they run them even where SE3GYM_KERNELS=torch chose the torch paths."""
+    with _kernels.use_backend("compiled"):
+        yield
+
+
 def _metrics(n, dtype):
     W = torch.cat([metrics.sample(f, n, generator=torch.Generator().manual_seed(i)) for i, f in
                    enumerate(("W0", "WH", "WB", "WC", "WCB"))]).to(dtype)

@@ -120,12 +120,13 @@ def test_switch_reports_state():
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_log_poses_matches_torch_and_declines_autograd(dtype):
     g = se3.exp(_twists(40)).to(dtype).reshape(4, 10, 4, 4)
-    out = _kernels.log_poses(g)
-    assert out.shape == (4, 10, 6) and out.dtype == dtype
-    ref = se3.log(g.double(), check=False).to(dtype)
-    tol = 1e-11 if dtype == torch.float64 else 1e-5
-    torch.testing.assert_close(out, ref, rtol=tol, atol=tol)
-    assert _kernels.log_poses(g.clone().requires_grad_(True)) is None  # autograd: the torch log
+    with _kernels.use_backend("compiled"):  # (also where SE3GYM_KERNELS=torch chose the torch paths)
+        out = _kernels.log_poses(g)
+        assert out.shape == (4, 10, 6) and out.dtype == dtype
+        ref = se3.log(g.double(), check=False).to(dtype)
+        tol = 1e-11 if dtype == torch.float64 else 1e-5
+        torch.testing.assert_close(out, ref, rtol=tol, atol=tol)
+        assert _kernels.log_poses(g.clone().requires_grad_(True)) is None  # autograd: the torch log
     with _kernels.torch_paths():
         assert _kernels.log_poses(g) is None
 
