@@ -40,6 +40,7 @@ try:  # sums may be reassociated (SIMD): 2-3x faster reductions, rounding-level 
 except ImportError:  # pragma: no cover - exercised only where numba is missing
     njit_sum = njit
 
+
 @njit_sum
 def _coefficients(A, powers, T, c, M, a):
     """``a = sum_p T^powers[p] A[p] + c @ M`` (6, n+1): the completed plan at duration T."""

@@ -30,8 +30,8 @@ from __future__ import annotations
 
 import time
 import warnings
-from functools import lru_cache
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import torch
 from torch import Tensor

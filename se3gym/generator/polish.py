@@ -350,15 +350,15 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     Returns:
         :class:`PolishResult` (the pose is *not* yet refined to tolerance: run ``gauss_newton``).
     """
-    lo, hi = math.log(T_bounds[0]), math.log(T_bounds[1])
-    if limits is not None and (not (dyn_weight > 0 and math.isfinite(dyn_weight)) or int(dyn_points) < 1):
-        raise ValueError(f"dyn_weight must be > 0 and dyn_points >= 1, got {dyn_weight!r}, {dyn_points!r}")
+    if limits is not None:
+        _check_dyn(dyn_weight, dyn_points)
     _check_shapes(a0, M, c0, T, g_target, W, a0_of_T)
     if _kernels.serves(a0, M, c0, T, g_target, W) and (a0_of_T is None or hasattr(a0_of_T, "laurent")):
         return _compiled(a0, M, c0, T, g_target, W, s, n_steps, [limits], [int(iterations)], mu0, a0_of_T, alpha_t,
                          T_bounds, rtol, dyn_weight, dyn_points)
     prob = _PolishProblem(a0, M, g_target, W, s, n_steps, a0_of_T, alpha_t)
     B, f64 = c0.shape[0], torch.float64
+    lo, hi = math.log(T_bounds[0]), math.log(T_bounds[1])
     everyone = torch.arange(B)
     c, T = c0.clone(), T.clone()
     if limits is not None:  # the penalty weight, relative to the start's objective
@@ -407,6 +407,11 @@ def polish_energy(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
             stuck = ~ok & ((mui >= MU_MAX) | flat)
             active[idx] = ~(small | stuck)
     return PolishResult(c=best_c, energy=best_J, initial_energy=J0, iterations=iters, T=best_T)
+
+
+def _check_dyn(dyn_weight: float, dyn_points: int) -> None:
+    if not (dyn_weight > 0 and math.isfinite(dyn_weight)) or int(dyn_points) < 1:
+        raise ValueError(f"dyn_weight must be > 0 and dyn_points >= 1, got {dyn_weight!r}, {dyn_points!r}")
 
 
 def _check_shapes(a0, M, c0, T, g_target, W, a0_of_T) -> None:
@@ -466,7 +471,7 @@ def _problem_arrays(W: Tensor, g_target: Tensor) -> tuple:
     W = W.detach().to(f64)
     Wn = W.numpy()
     gi = g_target.detach().to(f64).numpy()
-    return tuple(np.ascontiguousarray(x) for x in (gi, Wn, np.linalg.inv(Wn), np.linalg.cholesky(Wn),
+    return tuple(np.ascontiguousarray(x) for x in (gi, Wn, metric_inverse(W).numpy(), np.linalg.cholesky(Wn),
                                                      christoffel(W).numpy()))
 
 
@@ -494,8 +499,8 @@ def polish_phases(a0: Tensor, M: Tensor, c0: Tensor, T: Tensor, g_target: Tensor
     limited = [p for p in phases if p is not None]
     if any(p != limited[0] for p in limited):
         raise ValueError(f"every limited phase must have the same limits, got {limited!r}")
-    if limited and (not (dyn_weight > 0 and math.isfinite(dyn_weight)) or int(dyn_points) < 1):
-        raise ValueError(f"dyn_weight must be > 0 and dyn_points >= 1, got {dyn_weight!r}, {dyn_points!r}")
+    if limited:
+        _check_dyn(dyn_weight, dyn_points)
     if _kernels.serves(a0, M, c0, T, g_target, W) and (a0_of_T is None or hasattr(a0_of_T, "laurent")):
         return _compiled(a0, M, c0, T, g_target, W, s, n_steps, phases, [int(k) for k in budgets], mu0, a0_of_T, alpha_t,
                          T_bounds, rtol, dyn_weight, dyn_points)
@@ -544,7 +549,7 @@ def _compiled(a0, M, c0, T, g_target, W, s, n_steps, phases, iterations, mu0, a0
                  _PolishProblem.h_t, flags, float(dyn_weight), math.log(T_bounds[0]), math.log(T_bounds[1]),
                  np.array(iterations, dtype=np.int64), float(mu0), float(rtol), E_OK, MU_MIN, MU_MAX, MU_CONVERGED,
                  c_out, T_out, J_out, J0_out, E0_out, iters)
-    T_new = torch.from_numpy(T_out) if a0_of_T is not None else T.detach().to(f64).clone()
-    return PolishResult(c=torch.from_numpy(c_out), energy=torch.from_numpy(J_out),
-                        initial_energy=torch.from_numpy(J0_out), iterations=torch.from_numpy(iters), T=T_new,
+    return PolishResult(c=torch.from_numpy(c_out), energy=torch.from_numpy(J_out),  # (a fixed T comes back as given)
+                        initial_energy=torch.from_numpy(J0_out), iterations=torch.from_numpy(iters),
+                        T=torch.from_numpy(T_out),
                         initial_pose_error=torch.from_numpy(E0_out))
