@@ -108,14 +108,14 @@ def run_finetune(fc: FinetuneConfig, data: QuadDataConfig, make_objective, *, st
     val = sample_quad_problems(fc.n_val, params, data, seed=10_000_019 + fc.seed, dtype=dtype,
                                gen_limits=gen.cfg.limits)
     opt = torch.optim.AdamW(gen.parameters(), lr=fc.lr, weight_decay=fc.weight_decay)
-    step0, elapsed0, metrics = 0, 0.0, {}
-    if resume and last.exists():
-        step0, elapsed0, metrics, mult_state = loop.resume_state(last, gen, opt, dtype)
-        obj.load_state_dict(mult_state)
-        log(f"resumed from {last} at step {step0}")
     meta = {"stage": stage, "init": str(fc.init), "init_meta_data": init_meta.get("data", {}),
             "finetune": dataclasses.asdict(fc), "quad_data": _data_dict(data), "loss": obj.loss.to_dict(),
             **(extra_meta or {})}
+    step0, elapsed0, metrics = 0, 0.0, {}
+    if resume and last.exists():
+        step0, elapsed0, metrics, mult_state = loop.resume_state(last, gen, opt, dtype, expect=meta)
+        obj.load_state_dict(mult_state)
+        log(f"resumed from {last} at step {step0}")
 
     def batch_loss(step: int):
         batch = sample_quad_problems(fc.batch, params, data, seed=fc.seed * 1_000_003 + step, dtype=dtype,

@@ -26,15 +26,19 @@ from finetune.penalties import QUAD_TERMS, QuadLimits, alignment_angle, anchor, 
 from finetune.stage1 import FinetuneConfig, Objective, build_common, load_sections, quad_params, run_finetune
 from se3gym.generator.losses import LossConfig, Multipliers
 from se3gym.generator.model import Generator
+from se3gym.geometry import se3
 
 
 #: The terms added after the first shipped chains: off (0) unless a config sets them, so a config
 #: written before them still trains what it did.
-LATER_TERMS = ("rotor", "align_rate", "end_rate")
+LATER_TERMS = ("rotor", "align_rate", "end_rate", "end_attitude")
+#: Stage 2's constraint terms: the quadrotor terms of :mod:`finetune.penalties` and the terminal
+#: attitude (:func:`end_attitude`).
+STAGE2_TERMS = QUAD_TERMS + ("end_attitude",)
 
 
 def _per_term(value: float, later: float = 0.0) -> dict:
-    return {k: (later if k in LATER_TERMS else value) for k in QUAD_TERMS}
+    return {k: (later if k in LATER_TERMS else value) for k in STAGE2_TERMS}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -54,7 +58,7 @@ class QuadPenaltyConfig:
             reference's duration): holds the durations where the anchor's weak duration part lets the
             penalties buy feasibility with slower plans (0: off).
         anchor: checkpoint of the frozen reference (stage 1); "" uses the stage's ``init``.
-        lambda0, rho, eta, lambda_max: dicts over ``QUAD_TERMS`` (the :data:`LATER_TERMS` default to 0,
+        lambda0, rho, eta, lambda_max: dicts over :data:`STAGE2_TERMS` (the :data:`LATER_TERMS` default to 0,
             off; a config may give a part of a dict, the rest keeps the defaults).
     """
 
@@ -77,8 +81,8 @@ class QuadPenaltyConfig:
     def __post_init__(self) -> None:
         for name in ("lambda0", "rho", "eta", "lambda_max"):
             d = getattr(self, name)
-            if set(d) != set(QUAD_TERMS) or not all(math.isfinite(float(v)) and float(v) >= 0 for v in d.values()):
-                raise ValueError(f"{name} must map each of {QUAD_TERMS} to a finite number >= 0, got {getattr(self, name)!r}")
+            if set(d) != set(STAGE2_TERMS) or not all(math.isfinite(float(v)) and float(v) >= 0 for v in d.values()):
+                raise ValueError(f"{name} must map each of {STAGE2_TERMS} to a finite number >= 0, got {getattr(self, name)!r}")
             object.__setattr__(self, name, {k: float(v) for k, v in d.items()})
         if not (math.isfinite(self.rotor_margin) and 0 < self.rotor_margin <= 1):
             raise ValueError(f"rotor_margin must be a fraction in (0, 1] of a rotor's largest thrust, got {self.rotor_margin!r}")
@@ -97,22 +101,41 @@ class QuadPenaltyConfig:
 
 
 class QuadMultipliers(Multipliers):
-    """Online multipliers of the quadrotor terms: ``Multipliers`` with the keys ``QUAD_TERMS``."""
+    """Online multipliers of the stage-2 terms: ``Multipliers`` with the keys :data:`STAGE2_TERMS`
+    (a state saved before a term existed starts that term at its ``lambda0``)."""
 
     def __init__(self, cfg: QuadPenaltyConfig, values: dict | None = None):  # noqa: D107 (same update rule)
         self.cfg = cfg
-        self.values = {k: float(cfg.lambda0[k]) for k in QUAD_TERMS}
+        self.values = {k: float(cfg.lambda0[k]) for k in STAGE2_TERMS}
         if values:
-            self.values.update({k: float(v) for k, v in values.items() if k in QUAD_TERMS})
+            self.values.update({k: float(v) for k, v in values.items() if k in STAGE2_TERMS})
 
 
-def stage2_terms(plan, batch: QuadProblems, limits: QuadLimits, units, points: int = 32) -> dict[str, torch.Tensor]:
-    """Per-problem quadrotor terms (each (B,)) of planning-unit plans of ``batch``, plus the mean
-    alignment angle ``align_deg`` [deg]."""
+def stage2_terms(plan, batch: QuadProblems, limits: QuadLimits, units, points: int = 32,
+                 n_steps: int = 16) -> dict[str, torch.Tensor]:
+    """Per-problem stage-2 terms (each (B,)) of planning-unit plans of ``batch`` (:data:`STAGE2_TERMS`),
+    plus the mean alignment angle ``align_deg`` [deg] and the terminal attitude error
+    ``end_attitude_deg`` [deg]."""
     st = quad_state(units.poly_from_planning(plan), batch.R0, limits, points)
     terms = quad_terms(st, limits)
     terms["align_deg"] = torch.rad2deg(alignment_angle(st)).mean(-1)
+    terms["end_attitude"] = end_attitude(plan, batch.boundary(), n_steps)
+    terms["end_attitude_deg"] = torch.rad2deg(terms["end_attitude"].sqrt())
     return terms
+
+
+def end_attitude(plan, boundary, n_steps: int = 16) -> torch.Tensor:
+    """(B,) ``|log(R_T^-1 R_hat_T)|^2`` [rad^2]: the squared angle between the plan's terminal attitude
+    (Magnus-4, ``n_steps`` steps) and the goal's.
+
+    The generator's pose constraint measures the terminal pose in the metric ``W``, whose rotational
+    block is ``J / (m ell^2)`` for a quadrotor (~5e-3 in the sprint units), so a raw plan can miss
+    the goal's heading by tens of degrees at almost no cost. A flight refines every plan onto the
+    exact pose, and turning the heading at the end turns the end velocity with it: the refinement
+    then changes the translation, and the thrust alignment that stage 2 trained is lost. This term
+    holds the terminal attitude in radians, independently of ``W``."""
+    g_hat = plan.end_pose(n_steps)
+    return se3.log(se3.inverse(boundary.relative()) @ g_hat, check=False)[..., :3].square().sum(-1)
 
 
 class Stage2Objective(Objective):
@@ -132,9 +155,9 @@ class Stage2Objective(Objective):
 
     def __call__(self, plan, batch: QuadProblems, step: int):
         loss, means = super().__call__(plan, batch, step)
-        terms = stage2_terms(plan, batch, self.limits, self.units, self.quad.points)
+        terms = stage2_terms(plan, batch, self.limits, self.units, self.quad.points, self.loss.n_steps)
         q = self.quad
-        for k in QUAD_TERMS:
+        for k in STAGE2_TERMS:
             c = terms[k]
             loss = loss + (self.qmult.values[k] * c + 0.5 * q.rho[k] * c * c).mean()
         with torch.no_grad():
@@ -152,7 +175,7 @@ class Stage2Objective(Objective):
 
     def update(self, means: dict[str, float]) -> None:
         super().update(means)
-        self.qmult.update({k: means[k] for k in QUAD_TERMS})
+        self.qmult.update({k: means[k] for k in STAGE2_TERMS})
 
     def state_dict(self) -> dict:
         return {**super().state_dict(), "quad": self.qmult.state_dict()}

@@ -11,6 +11,7 @@ after ``max_minutes`` or ``stop_after`` steps; a tqdm bar.
 from __future__ import annotations
 
 import csv
+import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -75,9 +76,44 @@ def wrote_outputs(cfg) -> None:
           cfg.export if cfg.export and Path(cfg.export).exists() else None)
 
 
-def resume_state(last: Path, gen, opt, dtype) -> tuple[int, float, dict, dict]:
-    """Load the snapshot ``last`` into ``gen`` and ``opt``; (step, elapsed_s, metrics, extra state)."""
+#: Loop settings a resumed run may change: how long it runs and how it reports and saves, not what
+#: it trains (the schedule's length, ``steps``, may grow: a run is extended by resuming it).
+RESUMABLE = ("steps", "eval_every", "checkpoint_every_s", "out_dir", "export", "threads", "max_minutes",
+             "stop_after", "progress")
+
+
+def config_diff(a, b, prefix: str = "", skip: tuple = ()) -> list[str]:
+    """The dotted keys where two nested config dicts differ, as ``key: a != b`` (``skip``: leaf
+    names ignored at any depth)."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        if k in skip:
+            continue
+        x, y = a.get(k, "<missing>"), b.get(k, "<missing>")
+        if isinstance(x, dict) and isinstance(y, dict):
+            out += config_diff(x, y, f"{prefix}{k}.", skip)
+        elif x != y:
+            out.append(f"{prefix}{k}: {x!r} != {y!r}")
+    return out
+
+
+def resume_state(last: Path, gen, opt, dtype, expect: dict | None = None) -> tuple[int, float, dict, dict]:
+    """Load the snapshot ``last`` into ``gen`` and ``opt``; (step, elapsed_s, metrics, extra state).
+
+    ``expect``: the run's own settings (a part of its checkpoint meta, as JSON-like dicts): a snapshot
+    whose meta disagrees anywhere but in :data:`RESUMABLE` was written by another run (an old
+    experiment in the same ``out_dir``) and is refused, naming the keys, instead of being continued
+    under the new settings."""
     snap = ckpt.read(last)
+    if expect is not None:
+        have = json.loads(json.dumps({k: snap["meta"].get(k, "<missing>") for k in expect}, default=str))
+        want = json.loads(json.dumps(expect, default=str))
+        diff = config_diff(have, want, skip=RESUMABLE)
+        if diff:
+            more = f" (and {len(diff) - 6} more)" if len(diff) > 6 else ""
+            raise ValueError(f"{last} was written by a run with other settings: {'; '.join(diff[:6])}{more} "
+                             f"(snapshot != this run). Start over with --no-resume, or give this run another "
+                             f"out_dir")
     gen.load_state_dict({k: v.to(dtype) for k, v in snap["state_dict"].items()})
     opt.load_state_dict(snap["optimizer"])
     return int(snap["step"]), float(snap["elapsed_s"]), dict(snap["meta"].get("metrics", {})), snap["multipliers"]

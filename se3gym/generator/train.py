@@ -234,18 +234,9 @@ def evaluate(gen: Generator, ps: ProblemSet, n_steps: int = 64) -> dict[str, flo
             "val_T": float(plan.T.mean()), "val_finite": float(finite.double().mean())}
 
 
-def _config_diff(a: dict, b: dict, prefix: str = "") -> str:
+def _config_diff(a: dict, b: dict) -> str:
     """The keys where two nested config dicts differ, as ``key: a != b`` (first few)."""
-    out = []
-    for k in sorted(set(a) | set(b)):
-        x, y = a.get(k), b.get(k)
-        if isinstance(x, dict) and isinstance(y, dict):
-            sub = _config_diff(x, y, f"{prefix}{k}.")
-            if sub:
-                out.append(sub)
-        elif x != y:
-            out.append(f"{prefix}{k}: {x!r} != {y!r}")
-    return "; ".join(out[:6])
+    return "; ".join(loop.config_diff(a, b)[:6])
 
 
 def _dist() -> tuple[int, int]:
@@ -282,13 +273,14 @@ def train(run: RunConfig, resume: bool = True, log=print) -> tuple[dict, Generat
     opt = torch.optim.AdamW(gen.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     mult = Multipliers(lc, start_lambda)
     step0, elapsed0, metrics = 0, 0.0, {}
+    meta = {"data": data_version(run.data, tc.dtype), "run": run.to_dict(), "world_size": world}
     if resume and last.exists():
-        step0, elapsed0, metrics, mult_state = loop.resume_state(last, gen, opt, dtype)
+        step0, elapsed0, metrics, mult_state = loop.resume_state(last, gen, opt, dtype,
+                                                                 expect={k: meta[k] for k in ("data", "run")})
         mult = Multipliers(lc, mult_state)
         if rank == 0:
             log(f"resumed from {last} at step {step0}")
     model = torch.nn.parallel.DistributedDataParallel(gen) if world > 1 else gen
-    meta = {"data": data_version(run.data, tc.dtype), "run": run.to_dict(), "world_size": world}
     per_rank = tc.batch // world + (1 if rank < tc.batch % world else 0)
 
     def batch_loss(step: int):

@@ -238,3 +238,57 @@ def test_sprint_configs_and_the_shipped_chains_terms():
         for term in ("rotor", "align_rate", "end_rate"):
             assert q.lambda0[term] == q.rho[term] == q.eta[term] == 0.0, (name, term)
         assert q.w_duration == 0.0
+
+
+def test_end_attitude_is_the_squared_terminal_angle():
+    """A constant yaw rate w for T seconds ends rotated by w T about z: against a goal at I the term
+    is (w T)^2, against the goal Rz(w T) it is 0 (whatever the translation does)."""
+    from finetune.stage2 import end_attitude
+    from se3gym.geometry import se3
+    from se3gym.trajectory import Boundary, TwistPolynomial
+
+    T, w = 2.0, 0.3
+    coeffs = torch.zeros(2, 6, 1, dtype=torch.float64)  # a constant body twist: yaw rate w, forward 0.5 m/s
+    coeffs[:, 2, 0], coeffs[:, 3, 0] = w, 0.5
+    poly = TwistPolynomial(coeffs, T)
+    I = torch.eye(4, dtype=torch.float64).expand(2, 4, 4)
+    goal = se3.exp(torch.tensor([[0, 0, 0, 0, 0, 0], [0, 0, w * T, 0, 0, 0]], dtype=torch.float64))
+    z = torch.zeros(2, 6, dtype=torch.float64)
+    bd = Boundary(I, goal, z, z, z, z)
+    c = end_attitude(poly, bd, n_steps=8)
+    torch.testing.assert_close(c, torch.tensor([(w * T) ** 2, 0.0], dtype=torch.float64), rtol=1e-10, atol=1e-12)
+
+
+def test_end_attitude_term_lowers_the_terminal_angle(init, tmp_path):
+    """With the end_attitude multiplier on (the only quadrotor term), a short run lowers the mean
+    terminal attitude error on a fixed held-out set below an equal run without it."""
+    ref = Generator.load(init)
+    batch = fixed_set()
+    loss = dataclasses.replace(LOSS, w_el=0.0)
+    got = {}
+    for on in (False, True):
+        lam = {k: 0.0 for k in QUAD.lambda0}
+        lam["end_attitude"] = 1e3 if on else 0.0
+        quad = dataclasses.replace(QUAD, lambda0=lam, rho={k: 0.0 for k in QUAD.rho}, w_anchor=0.0)
+        cfg = Stage2Config(finetune=fcfg(init, tmp_path / str(on), steps=15, batch=16, lr=1e-3, eval_every=15),
+                           loss=loss, quad=quad)
+        _, gen = train_stage2(cfg, resume=False, log=lambda *_: None)
+        got[on] = stage2_loss(gen, ref, batch, loss, quad)["end_attitude_deg"]
+    assert got[True] < 0.8 * got[False], got
+
+
+def test_resume_refuses_a_snapshot_of_other_settings(init, tmp_path):
+    """A snapshot left in out_dir by a run with other settings (an old experiment) is refused,
+    naming the setting; the run's length and its reporting may change (a run is extended so)."""
+    part = Stage1Config(finetune=fcfg(init, tmp_path, stop_after=2), loss=LOSS)
+    train_stage1(part, resume=False, log=lambda *_: None)
+    other = dataclasses.replace(part, finetune=dataclasses.replace(part.finetune, stop_after=0, lr=3e-4))
+    with pytest.raises(ValueError, match=r"other settings: finetune\.lr: 0\.0001 != 0\.0003.*--no-resume"):
+        train_stage1(other, log=lambda *_: None)
+    with pytest.raises(ValueError, match=r"loss\.w_energy"):
+        train_stage1(dataclasses.replace(part, loss=dataclasses.replace(LOSS, w_energy=2.0)), log=lambda *_: None)
+    msgs = []
+    longer = dataclasses.replace(part, finetune=dataclasses.replace(part.finetune, stop_after=0, steps=6, eval_every=3))
+    train_stage1(longer, log=msgs.append)
+    assert any("resumed" in m and "step 2" in m for m in msgs)
+    assert Generator.load(tmp_path / "export.pt").meta["step"] == 6

@@ -112,3 +112,16 @@ def test_loop_configs_share_one_validation(bad, match):
             cls(**bad)
     assert (TrainConfig().lr, FinetuneConfig().lr) == (1.0e-3, 1.0e-4)
     assert (TrainConfig().steps, FinetuneConfig().steps) == (2000, 400)
+
+
+def test_resume_refuses_a_snapshot_of_other_settings(tmp_path):
+    """out_dir's snapshot came from a run with another loss: resuming it under the new settings
+    would train neither, so it is refused, naming the key."""
+    train(_tiny(tmp_path, stop_after=3), resume=False, log=lambda m: None)
+    run = _tiny(tmp_path)
+    other = dataclasses.replace(run, loss=dataclasses.replace(run.loss, w_energy=0.5))
+    with pytest.raises(ValueError, match=r"run\.loss\.w_energy: 1\.0 != 0\.5"):
+        train(other, resume=True, log=lambda m: None)
+    lines = []
+    train(run, resume=True, log=lines.append)  # the same settings (but stop_after) resume
+    assert any("resumed" in line and "step 3" in line for line in lines)
