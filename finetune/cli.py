@@ -72,6 +72,9 @@ def build_parser(p: argparse.ArgumentParser) -> None:
     e.add_argument("--physics", choices=("ideal", "realistic", "windy"), default="ideal",
                    help="physics preset of the agile flights and the sweep")
     e.add_argument("--out-dir", default="runs/finetune_eval", help="where STEM.{md,json} and STEM_sweep.png go (STEM: finetune, or finetune_sprint with --regime sprint)")
+    e.add_argument("--aligned", action="store_true",
+                   help="also fly the pretrained model and stage 2 with thrust-aligned plans (se3gym fly --align; "
+                        "finetune.aligned) on the agile courses: rows 'pretrained, aligned' and 'stage2, aligned'")
     e.add_argument("--json", action="store_true", help="print the payload as a last line of JSON")
     e.add_argument("--force", action="store_true", help="replace the results (finetune.* or finetune_sprint.*) in docs/results/")
 
@@ -119,7 +122,8 @@ def run(args: argparse.Namespace) -> int:
         sweep = [] if args.sweep.strip().lower() == "none" else [float(a) for a in args.sweep.split(",") if a.strip()]
         if any(not (math.isfinite(a) and a > 0) for a in sweep + [args.agility]):
             raise ValueError(f"agility settings must be finite numbers > 0, got --agility {args.agility}, --sweep {args.sweep}")
-        extra, reserved = {}, ("pretrained", "stage1", "stage2", "stage2 (realistic)")
+        extra, reserved = {}, ("pretrained", "stage1", "stage2", "stage2 (realistic)", "pretrained, aligned",
+                                 "stage2, aligned")
         for item in args.extra:
             name, sep, path = item.partition("=")
             if not sep or not name or not path or name in reserved or name in extra:
@@ -148,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
         payload = evaluate_checkpoints(paths, n_problems=args.problems, waypoints=tuple(args.waypoints),
                                        data=data, limits=limits, out_dir=args.out_dir, agile_courses=args.agile_courses, agility=args.agility,
                                        sweep=sweep, sweep_courses=args.sweep_courses, physics=args.physics,
-                                       regime=args.regime, stem=stem)
+                                       regime=args.regime, stem=stem, aligned=args.aligned)
         if args.json:
             print(json.dumps({k: payload[k] for k in ("results", "targets")}, default=float))
         return 0

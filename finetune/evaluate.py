@@ -94,13 +94,15 @@ def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, wa
                          data: QuadDataConfig | None = None, out_dir: str | Path | None = None,
                          limits: QuadLimits | None = None, log=print, *, agile_courses: int = 0,
                          agility: float = 3.5, sweep=(), sweep_courses: int = 50, physics: str = "ideal",
-                         regime: str = "agile", stem: str = "finetune") -> dict:
+                         regime: str = "agile", stem: str = "finetune", aligned: bool = False) -> dict:
     """Evaluate each checkpoint of ``paths`` (name -> file); write ``STEM.{md,json}`` (and with
     a ``sweep``, ``STEM_sweep.png``) under ``out_dir`` (None: do not write). Returns the payload.
 
     ``agile_courses`` held-out courses flown at ``agility`` and the speed ``sweep`` over agility
     settings (``sweep_courses`` courses each) are :mod:`finetune.agile`'s, under ``physics``, on the
-    courses and planning units of ``regime`` (``se3gym.envs.units.REGIMES``)."""
+    courses and planning units of ``regime`` (``se3gym.envs.units.REGIMES``); ``aligned`` adds the
+    agile flights of the pretrained model and stage 2 planned by :class:`finetune.aligned.AlignedPlanner`
+    (rows ``"pretrained, aligned"`` and ``"stage2, aligned"``)."""
     import quad_sim
     from se3gym.results import machine_info
 
@@ -144,6 +146,12 @@ def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, wa
             payload["agile"]["results"]["stage2 (realistic)"] = r
             log(f"stage2 at agility {agility:g}, realistic physics: crash rate {r['crash_rate']:.2f}, rms "
                 f"{1e3 * r['rms_tracking_error_mean']:.1f} mm")
+        for name in ("pretrained", "stage2") if aligned and agile_courses else ():
+            if name in models:
+                r = fly_courses(models[name], agility, agile_courses, physics=physics, regime=regime, aligned=True)
+                payload["agile"]["results"][f"{name}, aligned"] = r
+                log(f"{name}, thrust-aligned plans, at agility {agility:g}: crash rate {r['crash_rate']:.2f}, "
+                    f"attitude error {r['attitude_error_deg_mean']:.2f} deg, saturation {100 * r['saturation_share_mean']:.2f} %")
         payload["agile"]["targets"] = agile_targets(payload["agile"]["results"])
         if sweep:
             payload["sweep"] = {"agility": list(sweep), "courses": sweep_courses, "physics": physics,
@@ -171,6 +179,18 @@ def agile_targets(res: dict) -> dict:
     if p0:
         out["attitude_error_ratio"] = p0["attitude_error_deg_mean"] / max(s2["attitude_error_deg_mean"], 1e-12)
         out["attitude_error_5x_lower"] = bool(out["attitude_error_ratio"] >= 5.0)
+    a2, a0 = res.get("stage2, aligned"), res.get("pretrained, aligned")
+    if a2:  # stage 2 with thrust-aligned plans, against the pretrained model as flown by default and aligned
+        out.update({"aligned_mean_speed_ge_1_5": bool(a2["mean_speed_mean"] >= 1.5),
+                    "aligned_stage2_no_crash": a2["crash_rate"] == 0.0,
+                    "aligned_stage2_saturation_le_1pct": bool(a2["saturation_share_mean"] <= 0.01),
+                    "aligned_stage2_rms_le_2cm": bool(a2["rms_tracking_error_mean"] <= 0.02)})
+        if p0:
+            out["aligned_attitude_error_ratio"] = p0["attitude_error_deg_mean"] / max(a2["attitude_error_deg_mean"], 1e-12)
+            out["aligned_attitude_error_5x_lower"] = bool(out["aligned_attitude_error_ratio"] >= 5.0)
+        if a0:
+            out["aligned_vs_pretrained_aligned_ratio"] = (a0["attitude_error_deg_mean"]
+                                                          / max(a2["attitude_error_deg_mean"], 1e-12))
     return out
 
 
@@ -244,7 +264,10 @@ def markdown(payload: dict) -> str:
                   "in a `BatchSimulator`. "
                   "`align_deg`: angle between the plan's body z and the thrust direction its translation needs; "
                   "`attitude_error_deg`: planned vs flown attitude; errors in m, times in s, speeds in m/s "
-                  "(tracking, saturation and attitude over the courses that did not crash).", "",
+                  "(tracking, saturation and attitude over the courses that did not crash)."
+                  + (" Columns `, aligned`: the same courses with thrust-aligned plans (`se3gym fly --align`, "
+                     "`finetune.aligned`): each plan solved onto the exact pose with its attitude turned to the thrust "
+                     "its translation needs." if any(n.endswith(", aligned") for n in an) else ""), "",
                   markdown_table(["metric"] + an, [[k] + [ag["results"][n][k] for n in an] for k in SWEEP_KEYS]), "",
                   "Targets (issue 19, at this setting): " + (", ".join(f"{k} = {v}" for k, v in ag["targets"].items())
                                                              or "-")]

@@ -52,6 +52,12 @@ def add_course_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--replan", type=float, nargs="?", const=0.3, default=None, metavar="FRACTION",
                    help="replan at this fraction of every segment towards a moved goal (default 0.3 if given)")
     p.add_argument("--no-refine", action="store_true", help="fly the raw network plans (no exact-pose refinement)")
+    p.add_argument("--align", action="store_true",
+                   help="thrust-aligned planning (finetune.aligned): instead of the exact-pose refinement's minimum-norm "
+                        "correction, each plan is solved onto the exact pose with its attitude turned to the thrust "
+                        "its translation needs (the attitude the vehicle flies), its translation and heading held "
+                        "near the network's; ~0.3-0.6 s per segment. Sprint, agility 4: planned-vs-flown attitude "
+                        "error ~4.5 deg instead of ~13, at ~2.3 %% rotor saturation instead of ~1.2 %%")
     p.add_argument("--agility", type=float, default=None,
                    help="planning time unit 1/agility (default: the regime's): speeds x agility (<= 0.5 m/s at 1 "
                         "with the 0.25 m unit), accelerations x agility^2 (<= 1 m/s^2), body rates x agility "
@@ -147,12 +153,25 @@ def plan_from_args(args: argparse.Namespace):
     W = units.metric(quad.params.mass, quad.params.inertia)
     refine = not args.no_refine
     not_converged: list[int] = []  # per plan: refined plans that stopped above the pose tolerance
+    if getattr(args, "align", False):
+        if args.no_refine:
+            raise ValueError("--align and --no-refine exclude each other: aligned plans land on the exact pose")
+        from finetune.aligned import AlignedPlanner
 
-    def planner(bd, W_):
-        poly, info = gen.plan(bd, W_, refine=refine, return_info=True, warn=False)
-        if refine:
-            not_converged.append(int((~info.converged).sum()))
-        return poly
+        aligned = AlignedPlanner(gen, quad.params, units)
+
+        def planner(bd, W_, R0):
+            poly = aligned(bd, W_, R0=R0)
+            not_converged.append(sum(int(r["fallback"]) for r in aligned.last))  # with --align: fallbacks
+            return poly
+
+        planner.needs_start_attitude = True
+    else:
+        def planner(bd, W_):
+            poly, info = gen.plan(bd, W_, refine=refine, return_info=True, warn=False)
+            if refine:
+                not_converged.append(int((~info.converged).sum()))
+            return poly
 
     from se3gym.generator.plan import kernels_cached, warm_up
 
@@ -211,7 +230,9 @@ def run(args: argparse.Namespace) -> int:
         "plan_ms_per_segment": plan.plan_ms_per_segment(),
         "segments": len(plan.segments),
         "plan_terminal_error_max": float(plan.terminal_errors().max()),
-        "refine_not_converged": int(sum(not_converged)),
+        "refine_not_converged": 0 if args.align else int(sum(not_converged)),
+        "align": bool(args.align),
+        "align_fallbacks": int(sum(not_converged)) if args.align else 0,
         "crashed": bool(log.crashed),
         "crash_reason": log.crash_reason,
         "saturation_share": float(log.saturation_share),
@@ -254,6 +275,8 @@ def _print_table(s: dict) -> None:
         ("planning time per segment", f"{s['plan_ms_per_segment']:.1f} ms"),
         ("plan terminal error (max)", f"{s['plan_terminal_error_max']:.2e} m"),
         ("refinement not converged", f"{s['refine_not_converged']} of {s['segments']} plans" if s["refine"] else "-"),
+        *([("thrust-aligned plans", f"{s['segments'] - s['align_fallbacks']} of {s['segments']} (the others: the "
+                                    "refined plan)")] if s.get("align") else []),
         ("thrust saturation", f"{100 * s['saturation_share']:.1f} % of steps"),
         ("crashed", f"yes: {s['crash_reason']}" if s["crashed"] else "no"),
         ("recording", s["rrd"] or "-"),

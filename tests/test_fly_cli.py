@@ -103,6 +103,23 @@ def test_bad_course_is_a_clear_error(tmp_path, untrained_checkpoint, course, msg
     assert msg in out.stderr and "Traceback" not in out.stderr
 
 
+def test_fly_align_flies_the_planned_attitude(tmp_path):
+    """``--align``: the same course with thrust-aligned plans reaches every waypoint, every plan
+    aligned, and the flown attitude follows the plan's several times closer than with the refined
+    plans (the durations unchanged)."""
+    runs = {}
+    for flag in ((), ("--align",)):
+        out = _run("fly", "--json", "--waypoints", "3", "--no-rrd", *flag, cwd=tmp_path)
+        assert out.returncode == 0, out.stderr
+        runs[bool(flag)] = json.loads(out.stdout.strip().splitlines()[-1])
+    a, r = runs[True], runs[False]
+    assert a["align"] and not r["align"] and a["align_fallbacks"] == 0 and a["waypoints_reached"] == 3
+    assert a["attitude_error_deg"] < 0.6 * r["attitude_error_deg"], (a["attitude_error_deg"], r["attitude_error_deg"])
+    assert a["total_time"] == pytest.approx(r["total_time"], rel=1e-6)  # (its float64 copy of the model) and a["plan_terminal_error_max"] < 1e-5
+    out = _run("fly", "--align", "--no-refine", "--no-rrd", cwd=tmp_path)
+    assert out.returncode == 2 and "exclude each other" in out.stderr and "Traceback" not in out.stderr
+
+
 def test_missing_checkpoint_is_a_clear_error(tmp_path):
     out = _run("fly", "--checkpoint", str(tmp_path / "none.pt"), "--no-rrd", cwd=tmp_path)
     assert out.returncode == 2

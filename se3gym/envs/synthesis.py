@@ -132,7 +132,10 @@ def _plan_one(planner: Planner, W: Tensor, units: PlanningUnits, g0: np.ndarray,
                   units.twist_to_planning(f64(dxiT), order=1))
     t0 = time.perf_counter()
     with torch.no_grad():
-        poly = planner(bd[None], W[None])
+        if getattr(planner, "needs_start_attitude", False):  # e.g. finetune.aligned.AlignedPlanner
+            poly = planner(bd[None], W[None], R0=f64(g0[:3, :3])[None])
+        else:
+            poly = planner(bd[None], W[None])
     ms = 1e3 * (time.perf_counter() - t0)
     poly = units.poly_from_planning(poly[0])
     if not bool(torch.isfinite(poly.normalized).all()):
@@ -147,7 +150,9 @@ def plan_course(course: Course, planner: Planner, W: Tensor, units: PlanningUnit
 
     Args:
         course: the waypoints.
-        planner: e.g. ``lambda bd, W: gen.plan(bd, W, refine=True)``.
+        planner: e.g. ``lambda bd, W: gen.plan(bd, W, refine=True)``; a planner with the attribute
+            ``needs_start_attitude = True`` is also given ``R0=`` (1, 3, 3), the segment's world start
+            attitude (``finetune.aligned.AlignedPlanner``: the alignment is with gravity).
         W: (6, 6) metric in planning units (``units.metric(mass, inertia)``).
         units: the planning length unit.
         replan_fraction: if given, replan at this fraction of every segment (paper: 0.3).
