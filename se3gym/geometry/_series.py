@@ -128,11 +128,17 @@ def evaluate_many(kinds: tuple[str, ...], t: Tensor,
 
 
 _wrapped = getattr(getattr(torch._C, "_functorch", None), "is_functorch_wrapped_tensor", None)
+_fwad = torch.autograd.forward_ad
 
 
 def _plain(t: Tensor) -> bool:
-    """``t`` is an ordinary tensor outside autograd and functorch transforms (vmap, jacrev)."""
+    """``t`` is an ordinary tensor outside autograd and functorch transforms (vmap, jacrev) and
+    carries no forward-mode tangent (``torch.autograd.forward_ad`` duals, which
+    ``torch.autograd.functional.jacobian(strategy="forward-mode")`` makes): a compiled kernel would
+    drop it silently."""
     if torch.is_grad_enabled() and t.requires_grad:
+        return False
+    if _fwad._current_level >= 0 and _fwad.unpack_dual(t).tangent is not None:
         return False
     return _wrapped is not None and not _wrapped(t)
 

@@ -149,3 +149,23 @@ def test_backend_choice_is_explicit_and_scoped():
     with pytest.raises(ValueError, match="backend must be one of"):
         with _kernels.use_backend("cuda"):
             pass
+
+
+def test_forward_mode_derivatives_go_through_the_torch_paths():
+    """A forward-mode Jacobian of the end pose (dual tensors, which the compiled sweep cannot carry)
+    equals the reverse-mode one: the kernels decline dual tensors as they decline autograd."""
+    from torch.autograd.functional import jacobian
+
+    a = torch.randn(6, 5, generator=torch.Generator().manual_seed(3), dtype=torch.float64) * 0.5
+    T = torch.tensor(1.3, dtype=torch.float64)
+    f = lambda x: TwistPolynomial.from_normalized(x, T).end_pose(8)  # noqa: E731
+    with _kernels.use_backend("compiled"):
+        fwd = jacobian(f, a, strategy="forward-mode", vectorize=True)
+        rev = jacobian(f, a)
+        import torch.autograd.forward_ad as fwad
+
+        with fwad.dual_level():
+            g = f(fwad.make_dual(a, torch.ones_like(a)))
+            assert fwad.unpack_dual(g).tangent is not None
+    assert float(rev.abs().max()) > 0.1
+    torch.testing.assert_close(fwd, rev, rtol=1e-10, atol=1e-12)
