@@ -21,7 +21,8 @@ heading is free for the alignment and would otherwise wander), ``band`` the coll
 beyond ``[thrust_min_weight m g, thrust_max]`` (a plan that aligns by dropping into a near free fall asks
 for body rates that grow like ``1 / f``) and ``r(c) = log(gT^-1 g_hat_T(c))`` the terminal pose residual
 (the boundary twists stay exact by the completion). It takes ``iterations`` Gauss-Newton steps on the
-KKT system of the linearised problem (Jacobians by reverse-mode autograd), then minimum-norm
+KKT system of the linearised problem (Jacobians by forward-mode autograd: 54 unknowns, ~270
+residuals; the landing's 6-row Jacobian by reverse mode), then minimum-norm
 Gauss-Newton steps on ``r`` alone until ``|r| <= pose_tol`` (the landing). A problem whose result is not
 finite, does not land, or is not better aligned than ``c_0`` gets ``c_0`` back (counted in
 :attr:`AlignedPlanner.fallbacks`).
@@ -36,6 +37,7 @@ from __future__ import annotations
 
 import copy
 import math
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -173,8 +175,10 @@ class AlignedPlanner:
         eye = torch.eye(nx, dtype=x.dtype)
         f = residual(x)
         for _ in range(cfg.iterations):
-            with torch.enable_grad():
-                J = torch.autograd.functional.jacobian(residual, x, vectorize=True)
+            with torch.enable_grad(), warnings.catch_warnings():
+                # (torch's forward-mode decompositions script themselves with the deprecated torch.jit)
+                warnings.filterwarnings("ignore", message=r".*torch\.jit\.script.* is deprecated", category=FutureWarning)
+                J = torch.autograd.functional.jacobian(residual, x, vectorize=True, strategy="forward-mode")
             Jp, Jo = J[:6], J[6:]
             K = torch.zeros(nx + 6, nx + 6, dtype=x.dtype)
             K[:nx, :nx] = Jo.T @ Jo + cfg.eps * eye
