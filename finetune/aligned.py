@@ -27,11 +27,11 @@ Gauss-Newton steps on ``r`` alone until ``|r| <= pose_tol`` (the landing). A pro
 finite, does not land, or is not better aligned than ``c_0`` gets ``c_0`` back (counted in
 :attr:`AlignedPlanner.fallbacks`).
 
-On 20 sprint courses at agility 4 (ideal physics, the shipped sprint model) this took the planned-vs-flown
-attitude error from 12.9 to 4.2 deg at the same durations and speed, at 2.6 % rotor saturation against
-1.2 % (the aligned plans reach the waypoints level, with zero body rate and angular acceleration as the
-courses ask, so their translation builds and sheds its tilt faster). ``se3gym fly --align`` and
-``se3gym finetune eval`` use it; it costs ~0.3-0.6 s per segment on one CPU thread.
+On the 50 held-out sprint courses at agility 4 (ideal physics, the shipped sprint model;
+``assets/FINETUNE.md``) this takes the planned-vs-flown attitude error from 12.8 to 4.6 deg at the same
+durations and speed, at 2.5 % rotor saturation against 0.96 % (the aligned plans tilt in and out faster
+at the waypoints, where the courses ask for a level vehicle with zero body rate). ``se3gym fly --align``
+and ``se3gym finetune eval --aligned`` use it; it costs ~0.3 s per segment on one CPU thread.
 """
 from __future__ import annotations
 
