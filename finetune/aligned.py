@@ -127,6 +127,8 @@ class AlignedPlanner:
             raise ValueError(f"AlignedPlanner plans a (B,) batch of boundaries, got batch shape {tuple(boundary.shape)}")
         R0 = torch.as_tensor(R0, dtype=prop.c.dtype)
         check_tensor(R0, "R0", (3, 3))
+        if tuple(R0.shape[:-2]) not in ((), (B,)):
+            raise ValueError(f"R0 must be (3, 3) or ({B}, 3, 3) for {B} boundaries, got {tuple(R0.shape)}")
         R0 = R0.expand(B, 3, 3)
         cs, self.last = [], []
         for b in range(B):
@@ -184,7 +186,10 @@ class AlignedPlanner:
             K[:nx, :nx] = Jo.T @ Jo + cfg.eps * eye
             K[:nx, nx:], K[nx:, :nx] = Jp.T, Jp
             rhs = torch.cat((-(Jo.T @ f[6:] + cfg.eps * (x - x0)), -f[:6]))
-            step = torch.linalg.solve(K, rhs)[:nx]
+            try:
+                step = torch.linalg.solve(K, rhs)[:nx]
+            except torch.linalg.LinAlgError:  # a degenerate linearisation: keep what there is (or fall back)
+                break
             if not bool(torch.isfinite(step).all()):
                 break
             x = x + step
@@ -195,7 +200,10 @@ class AlignedPlanner:
                 break
             with torch.enable_grad():
                 Jp = torch.autograd.functional.jacobian(pose_of, x, vectorize=True)
-            x = x - Jp.T @ torch.linalg.solve(Jp @ Jp.T, f[:6])
+            try:
+                x = x - Jp.T @ torch.linalg.solve(Jp @ Jp.T, f[:6])
+            except torch.linalg.LinAlgError:
+                break
             f = residual(x)
         with torch.no_grad():
             r, st1, _ = parts(x)

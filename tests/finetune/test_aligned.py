@@ -100,6 +100,8 @@ def test_bad_input_is_refused(sprint):
         aligned(bd, W_)
     with pytest.raises(ValueError, match="R0"):
         aligned(bd, W_, R0=torch.eye(4, dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"R0 must be \(3, 3\) or \(1, 3, 3\)"):
+        aligned(bd, W_, R0=torch.eye(3, dtype=torch.float64).expand(2, 3, 3))
     with pytest.raises(ValueError, match=r"\(B,\) batch"):
         aligned(bd[0], W_[0], R0=R0[0])
     for bad in (dict(w_position=-1.0), dict(points=0), dict(eps=0.0), dict(iterations=1.5)):
