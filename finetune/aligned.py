@@ -110,6 +110,9 @@ class AlignedPlanner:
     def __init__(self, gen, params, units, config: AlignConfig | None = None):
         if next(gen.parameters()).dtype != torch.float64:  # the landing's tolerance is float64's
             gen = copy.deepcopy(gen).double()
+        if gen.cfg.variant != "hard":
+            raise ValueError(f"AlignedPlanner needs a generator of the 'hard' variant (its completion keeps the boundary "
+                             f"twists exact at any coefficients), got {gen.cfg.variant!r}")
         self.gen, self.units = gen.eval(), units
         self.cfg = AlignConfig() if config is None else config
         self.limits = QuadLimits.from_params(params)
@@ -123,9 +126,10 @@ class AlignedPlanner:
                              "alignment is with gravity")
         prop = self.gen.propose(boundary, W, refine=True, warn=False)
         B = prop.c.shape[0] if prop.c.dim() == 3 else None
-        if B is None or tuple(boundary.shape) != (B,):
-            raise ValueError(f"AlignedPlanner plans a (B,) batch of boundaries, got batch shape {tuple(boundary.shape)}")
-        R0 = torch.as_tensor(R0, dtype=prop.c.dtype)
+        if B is None or B == 0 or tuple(prop.boundary.shape) != (B,):
+            raise ValueError(f"AlignedPlanner plans a (B,) batch (B >= 1) of boundaries, got batch shape "
+                             f"{tuple(boundary.shape)}")
+        R0 = torch.as_tensor(R0, dtype=prop.c.dtype, device=prop.c.device)
         check_tensor(R0, "R0", (3, 3))
         if tuple(R0.shape[:-2]) not in ((), (B,)):
             raise ValueError(f"R0 must be (3, 3) or ({B}, 3, 3) for {B} boundaries, got {tuple(R0.shape)}")
@@ -174,7 +178,7 @@ class AlignedPlanner:
                               cfg.w_heading * (st.R[..., :2, 0].reshape(-1) - head0), cfg.w_thrust * band.reshape(-1)))
 
         x, nx = x0.clone(), x0.numel()
-        eye = torch.eye(nx, dtype=x.dtype)
+        eye = torch.eye(nx, dtype=x.dtype, device=x.device)
         f = residual(x)
         for _ in range(cfg.iterations):
             with torch.enable_grad(), warnings.catch_warnings():
@@ -182,7 +186,7 @@ class AlignedPlanner:
                 warnings.filterwarnings("ignore", message=r".*torch\.jit\.script.* is deprecated", category=FutureWarning)
                 J = torch.autograd.functional.jacobian(residual, x, vectorize=True, strategy="forward-mode")
             Jp, Jo = J[:6], J[6:]
-            K = torch.zeros(nx + 6, nx + 6, dtype=x.dtype)
+            K = torch.zeros(nx + 6, nx + 6, dtype=x.dtype, device=x.device)
             K[:nx, :nx] = Jo.T @ Jo + cfg.eps * eye
             K[:nx, nx:], K[nx:, :nx] = Jp.T, Jp
             rhs = torch.cat((-(Jo.T @ f[6:] + cfg.eps * (x - x0)), -f[:6]))

@@ -106,6 +106,8 @@ def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, wa
     import quad_sim
     from se3gym.results import machine_info
 
+    if aligned and not agile_courses:
+        raise ValueError("aligned flights need agile courses (agile_courses >= 1, --agile-courses)")
     quad = quad_sim.Quadrotor.crazyflie()
     lim = limits or QuadLimits.from_params(quad.params)
     data = data or QuadDataConfig()

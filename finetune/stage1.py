@@ -90,11 +90,14 @@ def quad_params():
 
 
 def run_finetune(fc: FinetuneConfig, data: QuadDataConfig, make_objective, *, stage: str,
-                 resume: bool = True, extra_meta: dict | None = None, log=print) -> tuple[dict, Generator]:
+                 resume: bool = True, extra_meta: dict | None = None, log=print,
+                 resume_compat=None) -> tuple[dict, Generator]:
     """Fine-tune from ``fc.init`` (module docstring); returns (last metrics, the generator).
 
     Args:
         make_objective: ``gen -> Objective`` (stage 1: :class:`Objective`).
+        resume_compat: ``(snapshot meta, this run's meta) -> None``, fills in what a snapshot older than
+            a setting lacks (``se3gym.generator.loop.resume_state``).
         stage: "stage1" | "stage2", written into the checkpoint meta.
     """
     dtype = _dtype(fc.dtype)  # (thread policy is the caller's: the command sets fc.threads)
@@ -113,7 +116,8 @@ def run_finetune(fc: FinetuneConfig, data: QuadDataConfig, make_objective, *, st
             **(extra_meta or {})}
     step0, elapsed0, metrics = 0, 0.0, {}
     if resume and last.exists():
-        step0, elapsed0, metrics, mult_state = loop.resume_state(last, gen, opt, dtype, expect=meta)
+        step0, elapsed0, metrics, mult_state = loop.resume_state(last, gen, opt, dtype, expect=meta,
+                                                                 compat=resume_compat)
         obj.load_state_dict(mult_state)
         log(f"resumed from {last} at step {step0}")
 

@@ -3,7 +3,7 @@
 From stage 1's checkpoint, on the same quadrotor problems, the loss is stage 1's (the generator's
 augmented Lagrangian) plus
 
-    sum_{i in align, rate, tilt, thrust, moment, rotor, align_rate, end_rate} mean(lambda_i c_i + rho_i / 2 c_i^2)
+    sum_{i in align, rate, tilt, thrust, moment, rotor, align_rate, end_rate, end_attitude} mean(lambda_i c_i + rho_i / 2 c_i^2)
     + w_anchor mean(anchor(plan, plan_stage1)) + w_duration mean(((T - T_stage1) / T_stage1)^2)
 
 with the quadrotor terms ``c_i`` of :mod:`finetune.penalties` (all ``>= 0``, so ``phi(c) = c`` as in
@@ -112,19 +112,19 @@ class QuadMultipliers(Multipliers):
 
 
 def stage2_terms(plan, batch: QuadProblems, limits: QuadLimits, units, points: int = 32,
-                 n_steps: int = 16) -> dict[str, torch.Tensor]:
+                 n_steps: int = 16, end_attitude_on: bool = True) -> dict[str, torch.Tensor]:
     """Per-problem stage-2 terms (each (B,)) of planning-unit plans of ``batch`` (:data:`STAGE2_TERMS`),
     plus the mean alignment angle ``align_deg`` [deg] and the terminal attitude error
     ``end_attitude_deg`` [deg]."""
     st = quad_state(units.poly_from_planning(plan), batch.R0, limits, points)
     terms = quad_terms(st, limits)
     terms["align_deg"] = torch.rad2deg(alignment_angle(st)).mean(-1)
-    terms["end_attitude"] = end_attitude(plan, batch.boundary(), n_steps)
+    terms["end_attitude"] = end_attitude(plan, batch.boundary(), n_steps, grad=end_attitude_on)
     terms["end_attitude_deg"] = torch.rad2deg(terms["end_attitude"].sqrt())
     return terms
 
 
-def end_attitude(plan, boundary, n_steps: int = 16) -> torch.Tensor:
+def end_attitude(plan, boundary, n_steps: int = 16, grad: bool = True) -> torch.Tensor:
     """(B,) ``|log(R_T^-1 R_hat_T)|^2`` [rad^2]: the squared angle between the plan's terminal attitude
     (Magnus-4, ``n_steps`` steps) and the goal's.
 
@@ -133,7 +133,11 @@ def end_attitude(plan, boundary, n_steps: int = 16) -> torch.Tensor:
     the goal's heading by tens of degrees at almost no cost. A flight refines every plan onto the
     exact pose, and turning the heading at the end turns the end velocity with it: the refinement
     then changes the translation, and the thrust alignment that stage 2 trained is lost. This term
-    holds the terminal attitude in radians, independently of ``W``."""
+    holds the terminal attitude in radians, independently of ``W``. ``grad=False``: measured only (no
+    autograd graph: the term is off)."""
+    if not grad:
+        with torch.no_grad():
+            return end_attitude(plan, boundary, n_steps)
     g_hat = plan.end_pose(n_steps)
     return se3.log(se3.inverse(boundary.relative()) @ g_hat, check=False)[..., :3].square().sum(-1)
 
@@ -155,8 +159,9 @@ class Stage2Objective(Objective):
 
     def __call__(self, plan, batch: QuadProblems, step: int):
         loss, means = super().__call__(plan, batch, step)
-        terms = stage2_terms(plan, batch, self.limits, self.units, self.quad.points, self.loss.n_steps)
         q = self.quad
+        on = any(v["end_attitude"] > 0 for v in (q.lambda0, q.rho, q.eta, self.qmult.values))  # else only measured
+        terms = stage2_terms(plan, batch, self.limits, self.units, q.points, self.loss.n_steps, end_attitude_on=on)
         for k in STAGE2_TERMS:
             c = terms[k]
             loss = loss + (self.qmult.values[k] * c + 0.5 * q.rho[k] * c * c).mean()
@@ -218,7 +223,20 @@ def train_stage2(cfg: Stage2Config, resume: bool = True, log=print) -> tuple[dic
     ref = Generator.load(ref_path).to(dtype)
     meta = {"anchor": str(ref_path), "quad": {k: getattr(cfg.quad, k) for k in cfg.quad.__dataclass_fields__}}
     return run_finetune(cfg.finetune, cfg.data, lambda gen: Stage2Objective(gen, cfg.loss, cfg.quad, ref, units=cfg.data.units),
-                        stage="stage2", resume=resume, extra_meta=meta, log=log)
+                        stage="stage2", resume=resume, extra_meta=meta, log=log, resume_compat=_older_terms_off)
+
+
+def _older_terms_off(have: dict, want: dict) -> None:
+    """A snapshot written before a term of :data:`LATER_TERMS` existed ran without it: where this run
+    has that term off (``lambda0 = rho = eta = 0``), its settings (``lambda_max`` too) match."""
+    hq, wq = have.get("quad"), want.get("quad")
+    if not isinstance(hq, dict) or not isinstance(wq, dict):
+        return
+    for term in LATER_TERMS:
+        if all(isinstance(hq.get(k), dict) and term not in hq[k] for k in ("lambda0", "rho", "eta", "lambda_max")) \
+                and all(wq.get(k, {}).get(term) == 0.0 for k in ("lambda0", "rho", "eta")):
+            for k in ("lambda0", "rho", "eta", "lambda_max"):
+                hq[k][term] = wq[k][term]
 
 
 __all__ = ["QuadDataConfig", "QuadMultipliers", "QuadPenaltyConfig", "Stage2Config", "Stage2Objective",

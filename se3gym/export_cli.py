@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     from se3gym.envs.units import regime
 
-    course, plan, quad, _, _ = plan_from_args(args)
+    course, plan, quad, not_converged, _ = plan_from_args(args)
     smooth = regime(args.regime).smooth  # how se3gym fly flies this regime's plans
     t, values, vel, acc = source_samples(plan, args.source, quad, smooth)
     durations = [float(s.poly.T) for s in plan.segments]
@@ -76,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
     path = pieces.to_csv(args.out)
     err = {k: np.abs(pieces.evaluate(t, k) - v).max(0) for k, v in ((0, values), (1, vel), (2, acc)) if v is not None}
     summary = {"csv": str(path), "source": args.source, "pieces": pieces.n_pieces, "duration": pieces.duration,
+               "align": bool(args.align), "align_fallbacks": int(sum(not_converged)) if args.align else 0,
                "upload_bytes": 132 * pieces.n_pieces,  # the firmware's float32 poly4d: 4 + 4 x 8 floats
                "position_error_max": float(err[0][:3].max()), "yaw_error_max_deg": float(np.degrees(err[0][3])),
                "velocity_error_max": float(err[1][:3].max()),

@@ -127,7 +127,8 @@ def waypoints_reached(position: np.ndarray, goals: np.ndarray, tol: float = REAC
 
 def plan_from_args(args: argparse.Namespace):
     """Plan the course the :func:`add_course_args` options name: (course, CoursePlan in SI, the
-    vehicle, per plan the refined plans that stopped above tolerance, planning wall time [s])."""
+    vehicle, per plan the refined plans that stopped above tolerance (with ``--align``: the plans that
+    fell back to the refined plan), planning wall time [s])."""
     import quad_sim
     from se3gym.envs.course import check_twist_limits, load_course
     from se3gym.envs.synthesis import plan_course
@@ -135,6 +136,8 @@ def plan_from_args(args: argparse.Namespace):
 
     if args.replan is not None and not 0.0 < args.replan < 1.0:
         raise ValueError(f"--replan must be a fraction in (0, 1), got {args.replan}")
+    if getattr(args, "align", False) and args.no_refine:
+        raise ValueError("--align and --no-refine exclude each other: aligned plans land on the exact pose")
     if args.regime is None:  # --agility alone keeps its meaning from before the regimes: the 0.25 m unit
         args.regime = "agile" if args.agility is not None else DEFAULT_REGIME
     r = regime(args.regime)
@@ -154,8 +157,6 @@ def plan_from_args(args: argparse.Namespace):
     refine = not args.no_refine
     not_converged: list[int] = []  # per plan: refined plans that stopped above the pose tolerance
     if getattr(args, "align", False):
-        if args.no_refine:
-            raise ValueError("--align and --no-refine exclude each other: aligned plans land on the exact pose")
         from finetune.aligned import AlignedPlanner
 
         aligned = AlignedPlanner(gen, quad.params, units)
@@ -274,7 +275,8 @@ def _print_table(s: dict) -> None:
         ("course time", f"{s['total_time']:.2f} s ({s['segments']} segments)"),
         ("planning time per segment", f"{s['plan_ms_per_segment']:.1f} ms"),
         ("plan terminal error (max)", f"{s['plan_terminal_error_max']:.2e} m"),
-        ("refinement not converged", f"{s['refine_not_converged']} of {s['segments']} plans" if s["refine"] else "-"),
+        ("refinement not converged", f"{s['refine_not_converged']} of {s['segments']} plans"
+         if s["refine"] and not s.get("align") else "-"),
         *([("thrust-aligned plans", f"{s['segments'] - s['align_fallbacks']} of {s['segments']} (the others: the "
                                     "refined plan)")] if s.get("align") else []),
         ("thrust saturation", f"{100 * s['saturation_share']:.1f} % of steps"),

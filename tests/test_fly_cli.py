@@ -115,7 +115,8 @@ def test_fly_align_flies_the_planned_attitude(tmp_path):
     a, r = runs[True], runs[False]
     assert a["align"] and not r["align"] and a["align_fallbacks"] == 0 and a["waypoints_reached"] == 3
     assert a["attitude_error_deg"] < 0.6 * r["attitude_error_deg"], (a["attitude_error_deg"], r["attitude_error_deg"])
-    assert a["total_time"] == pytest.approx(r["total_time"], rel=1e-6)  # (its float64 copy of the model) and a["plan_terminal_error_max"] < 1e-5
+    assert a["total_time"] == pytest.approx(r["total_time"], rel=1e-6)  # (its float64 copy of the model)
+    assert a["plan_terminal_error_max"] < 1e-5
     out = _run("fly", "--align", "--no-refine", "--no-rrd", cwd=tmp_path)
     assert out.returncode == 2 and "exclude each other" in out.stderr and "Traceback" not in out.stderr
 

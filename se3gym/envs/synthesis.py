@@ -23,7 +23,9 @@ from se3gym.envs.units import PlanningUnits
 from se3gym.trajectory import Boundary, TwistPolynomial
 
 #: A planner maps a batched problem from I to ``g`` (planning units) and a metric to plans.
-Planner = Callable[[Boundary, Tensor], TwistPolynomial]
+#: ``planner(boundary (1,), W (1, 6, 6)) -> TwistPolynomial (1,)`` in planning units; a planner with the
+#: attribute ``needs_start_attitude = True`` is called with ``R0=`` (1, 3, 3) as well.
+Planner = Callable[..., TwistPolynomial]
 
 
 def restrict(poly: TwistPolynomial, fraction: float) -> TwistPolynomial:

@@ -23,7 +23,7 @@ from torch import Tensor
 
 from se3gym.generator import checkpoint as ckpt
 
-__all__ = ["Hooks", "check_outputs", "lr_at", "resume_state", "run", "wrote_outputs"]
+__all__ = ["RESUMABLE", "Hooks", "check_outputs", "config_diff", "lr_at", "resume_state", "run", "wrote_outputs"]
 
 
 def lr_at(cfg, step: int) -> float:
@@ -82,33 +82,50 @@ RESUMABLE = ("steps", "eval_every", "checkpoint_every_s", "out_dir", "export", "
              "stop_after", "progress")
 
 
-def config_diff(a, b, prefix: str = "", skip: tuple = ()) -> list[str]:
+MISSING = "<missing>"
+
+
+def config_diff(a, b, prefix: str = "", skip: tuple = (), missing_is_off: bool = False) -> list[str]:
     """The dotted keys where two nested config dicts differ, as ``key: a != b`` (``skip``: leaf
-    names ignored at any depth)."""
+    names ignored at any depth). ``missing_is_off``: a key ``a`` lacks matches an off value of ``b``
+    (0, False, "", None or empty: a setting added since ``a`` was written, at its off default)."""
     out = []
     for k in sorted(set(a) | set(b)):
         if k in skip:
             continue
-        x, y = a.get(k, "<missing>"), b.get(k, "<missing>")
+        x, y = a.get(k, MISSING), b.get(k, MISSING)
         if isinstance(x, dict) and isinstance(y, dict):
-            out += config_diff(x, y, f"{prefix}{k}.", skip)
+            out += config_diff(x, y, f"{prefix}{k}.", skip, missing_is_off)
+        elif x == MISSING and missing_is_off and _off(y):
+            continue
         elif x != y:
             out.append(f"{prefix}{k}: {x!r} != {y!r}")
     return out
 
 
-def resume_state(last: Path, gen, opt, dtype, expect: dict | None = None) -> tuple[int, float, dict, dict]:
+def _off(v) -> bool:
+    if isinstance(v, dict):
+        return all(_off(u) for u in v.values())
+    return v is None or (not isinstance(v, str) and v == 0) or v in ("", [], ())
+
+
+def resume_state(last: Path, gen, opt, dtype, expect: dict | None = None,
+                 compat: Callable[[dict, dict], None] | None = None) -> tuple[int, float, dict, dict]:
     """Load the snapshot ``last`` into ``gen`` and ``opt``; (step, elapsed_s, metrics, extra state).
 
     ``expect``: the run's own settings (a part of its checkpoint meta, as JSON-like dicts): a snapshot
     whose meta disagrees anywhere but in :data:`RESUMABLE` was written by another run (an old
     experiment in the same ``out_dir``) and is refused, naming the keys, instead of being continued
-    under the new settings."""
+    under the new settings. A setting the snapshot predates matches its off value (a term added
+    since, at 0, trains what the snapshot's run did); ``compat(have, want)`` may fill in more of what
+    an older snapshot lacks (the snapshot's side, ``have``) before the comparison."""
     snap = ckpt.read(last)
     if expect is not None:
-        have = json.loads(json.dumps({k: snap["meta"].get(k, "<missing>") for k in expect}, default=str))
+        have = json.loads(json.dumps({k: snap["meta"].get(k, MISSING) for k in expect}, default=str))
         want = json.loads(json.dumps(expect, default=str))
-        diff = config_diff(have, want, skip=RESUMABLE)
+        if compat is not None:
+            compat(have, want)
+        diff = config_diff(have, want, skip=RESUMABLE, missing_is_off=True)
         if diff:
             more = f" (and {len(diff) - 6} more)" if len(diff) > 6 else ""
             raise ValueError(f"{last} was written by a run with other settings: {'; '.join(diff[:6])}{more} "
@@ -143,6 +160,8 @@ def run(gen, model, opt, cfg, hooks: Hooks, *, meta: dict, desc: str, step0: int
                mininterval=5.0, dynamic_ncols=True)
     t_start = t_ckpt = time.perf_counter()
     step, elapsed = step0, elapsed0
+    if step0 == 0 and main_process and log_path.exists():  # a fresh start (--no-resume) in a used out_dir:
+        log_path.replace(log_path.with_name("log.old.csv"))  # its rows would follow the old run's
     while step < cfg.steps:
         for grp in opt.param_groups:
             grp["lr"] = lr_at(cfg, step)

@@ -138,7 +138,7 @@ def _plain(t: Tensor) -> bool:
     drop it silently."""
     if torch.is_grad_enabled() and t.requires_grad:
         return False
-    if _fwad._current_level >= 0 and _fwad.unpack_dual(t).tangent is not None:
+    if getattr(_fwad, "_current_level", 0) >= 0 and _fwad.unpack_dual(t).tangent is not None:  # (private: if gone, ask)
         return False
     return _wrapped is not None and not _wrapped(t)
 

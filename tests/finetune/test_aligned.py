@@ -79,6 +79,11 @@ def test_a_plan_that_does_not_improve_falls_back_to_the_refined_plan(sprint):
     bd, W_, R0 = seen[0]
     torch.testing.assert_close(stuck(bd, W_, R0=R0).normalized, gen.plan(bd, W_, refine=True, warn=False).normalized,
                                rtol=0, atol=0)
+    # aligned but not landed (no landing steps, a tolerance the KKT steps alone do not reach): refined plan
+    unlanded = AlignedPlanner(gen, quad.params, units, AlignConfig(iterations=1, land_iterations=0, pose_tol=1e-14))
+    torch.testing.assert_close(unlanded(bd, W_, R0=R0).normalized,
+                               gen.plan(bd, W_, refine=True, warn=False).normalized, rtol=0, atol=0)
+    assert unlanded.last[0]["fallback"] and unlanded.last[0]["pose_residual"] > 1e-14
 
 
 def test_plan_course_hands_over_each_segments_start_attitude(sprint):

@@ -46,7 +46,7 @@ def test_stage2_lowers_its_loss(init, tmp_path):
     # the alignment term weighted up (its multiplier starts at 1e3), no EL term: a 15-step run with
     # fresh draws each step must lower the stage-2 loss (same multipliers) on a fixed held-out set
     loss = dataclasses.replace(LOSS, w_el=0.0)
-    quad = dataclasses.replace(QUAD, lambda0={k: 1e3 for k in QUAD.lambda0})
+    quad = dataclasses.replace(QUAD, lambda0={k: 0.0 if k == "end_attitude" else 1e3 for k in QUAD.lambda0})
     before = stage2_loss(Generator.load(init), ref, batch, loss, quad)
     cfg = Stage2Config(finetune=fcfg(init, tmp_path, steps=15, batch=16, lr=1e-4, eval_every=15), loss=loss, quad=quad)
     _, gen = train_stage2(cfg, resume=False, log=lambda *_: None)
@@ -78,7 +78,7 @@ def test_anchor_keeps_plans_near_stage1(init, tmp_path):
     batch = fixed_set()
     dist = {}
     for w in (0.0, 1.0e3):
-        q = dataclasses.replace(QUAD, w_anchor=w, lambda0={k: 1e3 for k in QUAD.lambda0})
+        q = dataclasses.replace(QUAD, w_anchor=w, lambda0={k: 0.0 if k == "end_attitude" else 1e3 for k in QUAD.lambda0})
         cfg = Stage2Config(finetune=fcfg(init, tmp_path / str(w), steps=10, batch=16, lr=1e-2, eval_every=10),
                            loss=LOSS, quad=q)
         _, gen = train_stage2(cfg, resume=False, log=lambda *_: None)
@@ -191,6 +191,10 @@ def test_cli_stage1_stage2_eval(init, tmp_path, capsys):
     md = (tmp_path / "sp" / "finetune_sprint.md").read_text()
     assert "(sprint chain)" in md and "## Sprint flights (agility 4" in md and "legs 1-1.5 m" in md
     assert main(["finetune", "eval", "--extra", "bad", "--out-dir", str(tmp_path / "x")]) == 2
+    capsys.readouterr()
+    assert main(["finetune", "eval", "--pretrained", init, "--aligned", "--agile-courses", "0", "--sweep", "none",
+                 "--out-dir", str(tmp_path / "y")]) == 2
+    assert "aligned flights need agile courses" in capsys.readouterr().err
 
 
 def test_shipped_configs_parse():
@@ -235,11 +239,12 @@ def test_sprint_configs_and_the_shipped_chains_terms():
         c = load_stage2(cfgs / name)
         assert c.data == s1.data
         assert c.quad.lambda0["rotor"] > 0 and c.quad.lambda0["align_rate"] > 0 and c.quad.w_duration > 0
+        assert c.quad.lambda0["end_attitude"] == c.quad.rho["end_attitude"] == 0.0  # (the shipped chain had none)
         assert c.finetune.export.startswith("runs/")
     for name in ("finetune_stage2.toml", "finetune_stage2_tighten.toml", "finetune_stage2_agile.toml",
                  "finetune_stage2_agile_tighten.toml", "finetune_stage2_agile_pose.toml"):
         q = load_stage2(cfgs / name).quad
-        for term in ("rotor", "align_rate", "end_rate"):
+        for term in ("rotor", "align_rate", "end_rate", "end_attitude"):
             assert q.lambda0[term] == q.rho[term] == q.eta[term] == 0.0, (name, term)
         assert q.w_duration == 0.0
 
@@ -264,10 +269,12 @@ def test_end_attitude_is_the_squared_terminal_angle():
 
 
 def test_end_attitude_term_lowers_the_terminal_angle(init, tmp_path):
-    """With the end_attitude multiplier on (the only quadrotor term), a short run lowers the mean
-    terminal attitude error on a fixed held-out set below an equal run without it."""
+    """With the end_attitude multiplier on (the only quadrotor term), a short run ends with a mean
+    terminal attitude error on a fixed held-out set well below an equal run without it, and not far
+    above where it started (the run without it drifts)."""
     ref = Generator.load(init)
     batch = fixed_set()
+    start = stage2_loss(ref, ref, batch)["end_attitude_deg"]
     loss = dataclasses.replace(LOSS, w_el=0.0)
     got = {}
     for on in (False, True):
@@ -278,7 +285,7 @@ def test_end_attitude_term_lowers_the_terminal_angle(init, tmp_path):
                            loss=loss, quad=quad)
         _, gen = train_stage2(cfg, resume=False, log=lambda *_: None)
         got[on] = stage2_loss(gen, ref, batch, loss, quad)["end_attitude_deg"]
-    assert got[True] < 0.8 * got[False], got
+    assert got[True] < 0.5 * got[False] and got[True] < 2.0 * start, (start, got)
 
 
 def test_resume_refuses_a_snapshot_of_other_settings(init, tmp_path):
@@ -296,3 +303,29 @@ def test_resume_refuses_a_snapshot_of_other_settings(init, tmp_path):
     train_stage1(longer, log=msgs.append)
     assert any("resumed" in m and "step 2" in m for m in msgs)
     assert Generator.load(tmp_path / "export.pt").meta["step"] == 6
+
+
+def test_resume_accepts_a_snapshot_older_than_an_off_setting(init, tmp_path):
+    """A stage-2 snapshot written before a term existed (its meta lacks the term's keys) resumes when
+    the run has that term off: it trains what the snapshot's run did. With the term on it is refused.
+    A fresh start (--no-resume) moves the old log aside instead of appending to it."""
+    from se3gym.generator import checkpoint as ckpt
+
+    part = Stage2Config(finetune=fcfg(init, tmp_path, stop_after=2), loss=LOSS, quad=QUAD)
+    train_stage2(part, resume=False, log=lambda *_: None)
+    last = tmp_path / "run" / "last.pt"
+    snap = ckpt.read(last)
+    for k in ("lambda0", "rho", "eta", "lambda_max"):
+        snap["meta"]["quad"][k].pop("end_attitude")
+    snap["multipliers"]["quad"].pop("end_attitude")
+    ckpt.atomic_save(snap, last)
+    on = dataclasses.replace(QUAD, lambda0={**QUAD.lambda0, "end_attitude": 10.0})
+    with pytest.raises(ValueError, match=r"quad\.lambda0\.end_attitude: '<missing>' != 10\.0"):
+        train_stage2(dataclasses.replace(part, quad=on), log=lambda *_: None)
+    msgs = []
+    train_stage2(dataclasses.replace(part, finetune=dataclasses.replace(part.finetune, stop_after=0)), log=msgs.append)
+    assert any("resumed" in m and "step 2" in m for m in msgs)
+    rows = (tmp_path / "run" / "log.csv").read_text().splitlines()
+    train_stage2(part, resume=False, log=lambda *_: None)
+    assert (tmp_path / "run" / "log.old.csv").read_text().splitlines() == rows
+    assert (tmp_path / "run" / "log.csv").read_text().splitlines()[0] == rows[0]  # a new header
