@@ -124,14 +124,17 @@ def fly_courses(gen, agility: float, n_courses: int = 50, *, physics: str = "ide
 
 
 def speed_sweep(models: dict, agilities, n_courses: int = 50, *, physics: str = "ideal", log=print,
-                regime: str = "agile") -> dict:
+                regime: str = "agile", aligned: tuple = ()) -> dict:
     """:func:`fly_courses` for every model (name -> Generator) at every agility (on ``regime``'s
-    courses); {name: [results]}."""
+    courses); {name: [results]}; the models named in ``aligned`` also with thrust-aligned plans
+    (``"NAME, aligned"``)."""
     out = {}
-    for name, gen in models.items():
+    runs = [(name, gen, False) for name, gen in models.items()] + \
+        [(f"{name}, aligned", models[name], True) for name in aligned if name in models]
+    for name, gen, al in runs:
         out[name] = []
         for a in agilities:
-            r = fly_courses(gen, float(a), n_courses, physics=physics, regime=regime)
+            r = fly_courses(gen, float(a), n_courses, physics=physics, regime=regime, aligned=al)
             r.pop("courses_detail")
             out[name].append(r)
             log(f"{name} agility {a:g}: crash rate {r['crash_rate']:.2f}, rms {1e3 * r['rms_tracking_error_mean']:.1f} mm, "

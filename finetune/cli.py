@@ -74,7 +74,8 @@ def build_parser(p: argparse.ArgumentParser) -> None:
     e.add_argument("--out-dir", default="runs/finetune_eval", help="where STEM.{md,json} and STEM_sweep.png go (STEM: finetune, or finetune_sprint with --regime sprint)")
     e.add_argument("--aligned", action="store_true",
                    help="also fly the pretrained model and stage 2 with thrust-aligned plans (se3gym fly --align; "
-                        "finetune.aligned) on the agile courses: rows 'pretrained, aligned' and 'stage2, aligned'")
+                        "finetune.aligned) on the agile courses (rows 'pretrained, aligned' and 'stage2, aligned'), and stage 2 "
+                        "so in the speed sweep")
     e.add_argument("--json", action="store_true", help="print the payload as a last line of JSON")
     e.add_argument("--force", action="store_true", help="replace the results (finetune.* or finetune_sprint.*) in docs/results/")
 

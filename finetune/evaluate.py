@@ -102,7 +102,7 @@ def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, wa
     settings (``sweep_courses`` courses each) are :mod:`finetune.agile`'s, under ``physics``, on the
     courses and planning units of ``regime`` (``se3gym.envs.units.REGIMES``); ``aligned`` adds the
     agile flights of the pretrained model and stage 2 planned by :class:`finetune.aligned.AlignedPlanner`
-    (rows ``"pretrained, aligned"`` and ``"stage2, aligned"``)."""
+    (rows ``"pretrained, aligned"`` and ``"stage2, aligned"``) and stage 2 so in the sweep."""
     import quad_sim
     from se3gym.results import machine_info
 
@@ -158,7 +158,7 @@ def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, wa
         if sweep:
             payload["sweep"] = {"agility": list(sweep), "courses": sweep_courses, "physics": physics,
                                 "results": speed_sweep(models, sweep, sweep_courses, physics=physics, log=log,
-                                                       regime=regime)}
+                                                       regime=regime, aligned=("stage2",) if aligned else ())}
     if out_dir is not None:
         from se3gym.results import write_results
 
