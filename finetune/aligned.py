@@ -31,7 +31,7 @@ On the 50 held-out sprint courses at agility 4 (ideal physics, the shipped sprin
 ``assets/FINETUNE.md``) this takes the planned-vs-flown attitude error from 12.8 to 4.6 deg at the same
 durations and speed, at 2.5 % rotor saturation against 0.96 % (the aligned plans tilt in and out faster
 at the waypoints, where the courses ask for a level vehicle with zero body rate). ``se3gym fly --align``
-and ``se3gym finetune eval --aligned`` use it; it costs ~0.3 s per segment on one CPU thread.
+and ``se3gym finetune eval --aligned`` use it; it costs 0.15-0.3 s per segment on one CPU thread.
 """
 from __future__ import annotations
 

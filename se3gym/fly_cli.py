@@ -56,7 +56,7 @@ def add_course_args(p: argparse.ArgumentParser) -> None:
                    help="thrust-aligned planning (finetune.aligned): instead of the exact-pose refinement's minimum-norm "
                         "correction, each plan is solved onto the exact pose with its attitude turned to the thrust "
                         "its translation needs (the attitude the vehicle flies), its translation and heading held "
-                        "near the network's; ~0.3 s per segment. Sprint, agility 4, 50 courses: planned-vs-flown "
+                        "near the network's; 0.15-0.3 s per segment. Sprint, agility 4, 50 courses: planned-vs-flown "
                         "attitude error 4.6 deg instead of 12.8, at 2.5 %% rotor saturation instead of 0.96 %%")
     p.add_argument("--agility", type=float, default=None,
                    help="planning time unit 1/agility (default: the regime's): speeds x agility (<= 0.5 m/s at 1 "
