@@ -30,7 +30,7 @@ SWEEP_KEYS = ("crash_rate", "rms_tracking_error_mean", "max_tracking_error_max",
 
 def fly_courses(gen, agility: float, n_courses: int = 50, *, physics: str = "ideal", seed: int = AGILE_SEED,
                 quad=None, threads: int | None = None, regime="agile", smooth: bool | None = None,
-                aligned: bool = False) -> dict:
+                aligned: bool = False, waypoint_attitude: str = "level") -> dict:
     """Plan and fly ``n_courses`` held-out courses at ``agility`` (module docstring); returns the
     aggregate figures (:data:`SWEEP_KEYS`) and ``courses`` (one dict per course).
 
@@ -38,7 +38,8 @@ def fly_courses(gen, agility: float, n_courses: int = 50, *, physics: str = "ide
     the pass-through speed (scaled to ``agility``); ``"agile"``: 0.25 m, legs 0.35-0.6 m, 0.15 m/s x
     agility); ``smooth`` flies each plan's poly4d fit (``CoursePlan.reference(smooth=True)``; None: the
     regime's choice); ``aligned`` plans with :class:`finetune.aligned.AlignedPlanner` instead of the
-    exact-pose refinement (``fallbacks`` in the result: its problems that got the refined plan)."""
+    exact-pose refinement (``fallbacks`` in the result: its problems that got the refined plan);
+    ``waypoint_attitude`` how the intermediate waypoints are passed (``se3gym.envs.course.pass_through``)."""
     import torch
 
     import quad_sim
@@ -66,7 +67,7 @@ def fly_courses(gen, agility: float, n_courses: int = 50, *, physics: str = "ide
     with torch.no_grad():
         for i in range(n_courses):
             course = reg.course(2 + i % 5, seed=seed + i)
-            plan = plan_course(course, planner, W, units, pass_speed=pass_speed)
+            plan = plan_course(course, planner, W, units, pass_speed=pass_speed, waypoint_attitude=waypoint_attitude)
             try:
                 ref = plan.reference(dt=0.01, smooth=smooth)
             except ValueError:  # a plan the quadrotor cannot follow (heading undefined): a crash
@@ -119,7 +120,7 @@ def fly_courses(gen, agility: float, n_courses: int = 50, *, physics: str = "ide
             "attitude_error_deg_mean": flown("attitude_error_deg", np.mean),
             "course_time_mean": float(np.mean(col("course_time"))),
             "mean_speed_mean": flown("mean_speed", np.mean),
-            "infeasible_plans": int(sum(infeasible)), "aligned": bool(aligned),
+            "infeasible_plans": int(sum(infeasible)), "aligned": bool(aligned), "waypoint_attitude": waypoint_attitude,
             "fallbacks": int(planner.fallbacks) if aligned else 0, "courses_detail": out}
 
 

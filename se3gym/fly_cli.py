@@ -52,6 +52,12 @@ def add_course_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--replan", type=float, nargs="?", const=0.3, default=None, metavar="FRACTION",
                    help="replan at this fraction of every segment towards a moved goal (default 0.3 if given)")
     p.add_argument("--no-refine", action="store_true", help="fly the raw network plans (no exact-pose refinement)")
+    p.add_argument("--waypoint-attitude", choices=("level", "thrust"), default="level",
+                   help="how intermediate waypoints (without given twists) are passed: 'level' (default), or "
+                        "'thrust': tilted with the acceleration of the turn through them, with the body rates that "
+                        "turn needs (se3gym.envs.course.pass_through); sprint, agility 4, 50 courses: rotor "
+                        "saturation 0.48 %% instead of 0.96 %% (attitude error 10.9 deg instead of 12.8), with "
+                        "--align 1.56 %% instead of 2.5 %% (3.8 deg instead of 4.6)")
     p.add_argument("--align", action="store_true",
                    help="thrust-aligned planning (finetune.aligned): instead of the exact-pose refinement's minimum-norm "
                         "correction, each plan is solved onto the exact pose with its attitude turned to the thrust "
@@ -184,7 +190,8 @@ def plan_from_args(args: argparse.Namespace):
         print(f"compiled the planning kernels in {compile_s:.0f} s")
     t0 = time.perf_counter()
     plan = plan_course(course, planner, W, units, replan_fraction=args.replan, seed=args.seed,
-                       pass_speed=r.pass_speed_at(args.agility))
+                       pass_speed=r.pass_speed_at(args.agility),
+                       waypoint_attitude=getattr(args, "waypoint_attitude", "level"))
     return course, plan, quad, not_converged, time.perf_counter() - t0
 
 
@@ -233,6 +240,7 @@ def run(args: argparse.Namespace) -> int:
         "plan_terminal_error_max": float(plan.terminal_errors().max()),
         "refine_not_converged": 0 if args.align else int(sum(not_converged)),
         "align": bool(args.align),
+        "waypoint_attitude": args.waypoint_attitude,
         "align_fallbacks": int(sum(not_converged)) if args.align else 0,
         "crashed": bool(log.crashed),
         "crash_reason": log.crash_reason,

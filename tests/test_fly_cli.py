@@ -121,6 +121,15 @@ def test_fly_align_flies_the_planned_attitude(tmp_path):
     assert out.returncode == 2 and "exclude each other" in out.stderr and "Traceback" not in out.stderr
 
 
+def test_fly_thrust_waypoints(tmp_path):
+    """``--waypoint-attitude thrust``: every waypoint reached, the plans land on the tilted goals."""
+    out = _run("fly", "--json", "--waypoints", "3", "--no-rrd", "--waypoint-attitude", "thrust", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["waypoint_attitude"] == "thrust" and res["waypoints_reached"] == 3 and not res["crashed"]
+    assert res["plan_terminal_error_max"] < 1e-5 and res["rms_tracking_error"] < 0.02
+
+
 def test_missing_checkpoint_is_a_clear_error(tmp_path):
     out = _run("fly", "--checkpoint", str(tmp_path / "none.pt"), "--no-rrd", cwd=tmp_path)
     assert out.returncode == 2

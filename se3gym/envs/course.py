@@ -264,6 +264,62 @@ def random_course(K: int = 4, seed: int = 0, *, start=(0.0, 0.0, 1.0), leg=(0.35
                   yaws=np.array(yaws), twists=nan, twist_dots=nan.copy())
 
 
+#: ``waypoint_attitude`` choices of :func:`pass_through` (``se3gym fly --waypoint-attitude``).
+WAYPOINT_ATTITUDES = ("level", "thrust")
+#: Cap on the pass-through acceleration of ``waypoint_attitude="thrust"`` [m/s^2] (half of g: <= 27 deg tilt).
+THRUST_PASS_ACC_MAX = 4.9
+
+
+def pass_through(course: Course, speed: float = 0.15, waypoint_attitude: str = "level"
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Boundary twists and waypoint attitudes of a course's segments: (K, 6) twists, (K, 6) twist
+    derivatives (body frame, SI) and (K, 3, 3) the attitudes the segments end at.
+
+    ``"level"``: :func:`pass_through_twists`, every waypoint at its yaw, level. ``"thrust"``: an
+    intermediate waypoint without given twists is passed as a quadrotor passes it on the circle
+    through it and its neighbours, at ``speed``: with that circle's centripetal acceleration
+    ``a = speed^2 kappa n`` (capped at :data:`THRUST_PASS_ACC_MAX`), its jerk ``-speed^3 kappa^2 t``
+    and snap ``-speed^4 kappa^3 n`` (scaled as ``a``), at the course's yaw with zero yaw rate, and the
+    attitude, body rates and angular acceleration these give by differential flatness (body z along
+    ``a + g e3``). A level waypoint asks an aligned plan for zero acceleration, jerk and snap there, so it
+    sheds its tilt just before each waypoint; a thrust-aligned one lets the turn run through it. The
+    last waypoint (rest) and waypoints with given twists stay level."""
+    if waypoint_attitude not in WAYPOINT_ATTITUDES:
+        raise ValueError(f"waypoint_attitude must be one of {WAYPOINT_ATTITUDES}, got {waypoint_attitude!r}")
+    xi, dxi = pass_through_twists(course, speed)
+    R_wp = course.poses()[:, :3, :3].copy()
+    if waypoint_attitude == "level":
+        return xi, dxi, R_wp
+    from quad_sim.flatness import flat_to_state
+
+    pts = np.vstack([course.start_position[None], course.positions])
+    for k in range(course.K - 1):
+        if np.all(np.isfinite(course.twists[k])) or np.all(np.isfinite(course.twist_dots[k])):
+            continue
+        u, w = pts[k + 1] - pts[k], pts[k + 2] - pts[k + 1]
+        t_hat = (pts[k + 2] - pts[k]) / max(np.linalg.norm(pts[k + 2] - pts[k]), 1e-12)
+        binormal = np.cross(u, w)
+        den = np.linalg.norm(u) * np.linalg.norm(w) * np.linalg.norm(u + w)
+        kappa = 2.0 * np.linalg.norm(binormal) / max(den, 1e-12)  # the circle through the three points
+        n_hat = np.cross(binormal, t_hat)
+        if kappa < 1e-9 or np.linalg.norm(n_hat) < 1e-12:
+            continue  # straight: level is the aligned attitude
+        n_hat /= np.linalg.norm(n_hat)
+        a_c = speed**2 * kappa
+        scale = min(1.0, THRUST_PASS_ACC_MAX / a_c)
+        acc = scale * a_c * n_hat
+        jerk = -scale * speed**3 * kappa**2 * t_hat
+        snap = -scale * speed**4 * kappa**3 * n_hat
+        z = np.zeros(1)
+        fs = flat_to_state(acc[None], jerk[None], snap[None], np.array([course.yaws[k]]), z, z, 1.0, (1.0, 1.0, 1.0))
+        R, om, omd = fs.R[0], fs.omega[0], fs.omega_dot[0]
+        vb = R.T @ (speed * t_hat)
+        xi[k] = np.concatenate((om, vb))
+        dxi[k] = np.concatenate((omd, R.T @ acc - np.cross(om, vb)))  # a_b = v_dot + omega x v
+        R_wp[k] = R
+    return xi, dxi, R_wp
+
+
 def pass_through_twists(course: Course, speed: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
     """Boundary twists at the waypoints: given ones where the course has them; elsewhere, at an
     intermediate waypoint, a body velocity of ``speed`` [m/s] along the chord from the previous to the

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from se3gym.envs.course import Course, check_legs, pass_through_twists
+from se3gym.envs.course import Course, check_legs, pass_through
 from se3gym.envs.units import PlanningUnits
 from se3gym.trajectory import Boundary, TwistPolynomial
 
@@ -147,7 +147,7 @@ def _plan_one(planner: Planner, W: Tensor, units: PlanningUnits, g0: np.ndarray,
 
 def plan_course(course: Course, planner: Planner, W: Tensor, units: PlanningUnits = PlanningUnits(), *,
                 replan_fraction: float | None = None, goal_shift: float = 0.05, seed: int = 0,
-                pass_speed: float = 0.15) -> CoursePlan:
+                pass_speed: float = 0.15, waypoint_attitude: str = "level") -> CoursePlan:
     """Plan a course segment by segment.
 
     Args:
@@ -161,6 +161,8 @@ def plan_course(course: Course, planner: Planner, W: Tensor, units: PlanningUnit
         goal_shift: how far [m] each goal moves at a replanning (uniform direction, seeded).
         seed: seed of the goal shifts.
         pass_speed: speed [m/s] through intermediate waypoints without given twists.
+        waypoint_attitude: ``"level"`` or ``"thrust"``: how intermediate waypoints are passed
+            (``se3gym.envs.course.pass_through``; ``"thrust"`` tilts them with the turn's acceleration).
 
     Returns:
         CoursePlan in SI.
@@ -169,8 +171,9 @@ def plan_course(course: Course, planner: Planner, W: Tensor, units: PlanningUnit
         raise ValueError(f"replan_fraction must be in (0, 1), got {replan_fraction}")
     check_legs(course, units.length)
     rng = np.random.default_rng(seed)
-    xiT_all, dxiT_all = pass_through_twists(course, pass_speed)
+    xiT_all, dxiT_all, R_wp = pass_through(course, pass_speed, waypoint_attitude)
     goals = course.poses()
+    goals[:, :3, :3] = R_wp
     g, xi, dxi = course.start_pose(), np.zeros(6), np.zeros(6)
     out = CoursePlan(goals=goals.copy())
     for k in range(course.K):
