@@ -148,7 +148,7 @@ def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, wa
             payload["agile"]["results"]["stage2 (realistic)"] = r
             log(f"stage2 at agility {agility:g}, realistic physics: crash rate {r['crash_rate']:.2f}, rms "
                 f"{1e3 * r['rms_tracking_error_mean']:.1f} mm")
-        for name in ("pretrained", "stage2") if aligned and agile_courses else ():
+        for name in ("pretrained", "stage2") if aligned else ():
             if name in models:
                 r = fly_courses(models[name], agility, agile_courses, physics=physics, regime=regime, aligned=True)
                 payload["agile"]["results"][f"{name}, aligned"] = r
@@ -175,24 +175,24 @@ def agile_targets(res: dict) -> dict:
     s2, p0 = res.get("stage2"), res.get("pretrained")
     if not s2:
         return {}
+    out = _stage2_targets(s2, p0)
+    a2, a0 = res.get("stage2, aligned"), res.get("pretrained, aligned")
+    if a2:  # stage 2 with thrust-aligned plans, against the pretrained model as flown by default and aligned
+        out.update({f"aligned_{k}": v for k, v in _stage2_targets(a2, p0).items()})
+        if a0:
+            out["aligned_vs_pretrained_aligned_ratio"] = (a0["attitude_error_deg_mean"]
+                                                          / max(a2["attitude_error_deg_mean"], 1e-12))
+    return out
+
+
+def _stage2_targets(s2: dict, p0: dict | None) -> dict:
+    """:func:`agile_targets` of one stage-2 flight result ``s2`` against the pretrained one ``p0``."""
     out = {"mean_speed_ge_1_5": bool(s2["mean_speed_mean"] >= 1.5), "stage2_no_crash": s2["crash_rate"] == 0.0,
            "stage2_saturation_le_1pct": bool(s2["saturation_share_mean"] <= 0.01),
            "stage2_rms_le_2cm": bool(s2["rms_tracking_error_mean"] <= 0.02)}
     if p0:
         out["attitude_error_ratio"] = p0["attitude_error_deg_mean"] / max(s2["attitude_error_deg_mean"], 1e-12)
         out["attitude_error_5x_lower"] = bool(out["attitude_error_ratio"] >= 5.0)
-    a2, a0 = res.get("stage2, aligned"), res.get("pretrained, aligned")
-    if a2:  # stage 2 with thrust-aligned plans, against the pretrained model as flown by default and aligned
-        out.update({"aligned_mean_speed_ge_1_5": bool(a2["mean_speed_mean"] >= 1.5),
-                    "aligned_stage2_no_crash": a2["crash_rate"] == 0.0,
-                    "aligned_stage2_saturation_le_1pct": bool(a2["saturation_share_mean"] <= 0.01),
-                    "aligned_stage2_rms_le_2cm": bool(a2["rms_tracking_error_mean"] <= 0.02)})
-        if p0:
-            out["aligned_attitude_error_ratio"] = p0["attitude_error_deg_mean"] / max(a2["attitude_error_deg_mean"], 1e-12)
-            out["aligned_attitude_error_5x_lower"] = bool(out["aligned_attitude_error_ratio"] >= 5.0)
-        if a0:
-            out["aligned_vs_pretrained_aligned_ratio"] = (a0["attitude_error_deg_mean"]
-                                                          / max(a2["attitude_error_deg_mean"], 1e-12))
     return out
 
 

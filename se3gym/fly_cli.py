@@ -52,7 +52,9 @@ def add_course_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--replan", type=float, nargs="?", const=0.3, default=None, metavar="FRACTION",
                    help="replan at this fraction of every segment towards a moved goal (default 0.3 if given)")
     p.add_argument("--no-refine", action="store_true", help="fly the raw network plans (no exact-pose refinement)")
-    p.add_argument("--waypoint-attitude", choices=("level", "thrust"), default="level",
+    from se3gym.envs.course import WAYPOINT_ATTITUDES
+
+    p.add_argument("--waypoint-attitude", choices=WAYPOINT_ATTITUDES, default="level",
                    help="how intermediate waypoints (without given twists) are passed: 'level' (default), or "
                         "'thrust': tilted with the acceleration of the turn through them, with the body rates that "
                         "turn needs (se3gym.envs.course.pass_through); sprint, agility 4, 50 courses: rotor "
@@ -142,7 +144,7 @@ def plan_from_args(args: argparse.Namespace):
 
     if args.replan is not None and not 0.0 < args.replan < 1.0:
         raise ValueError(f"--replan must be a fraction in (0, 1), got {args.replan}")
-    if getattr(args, "align", False) and args.no_refine:
+    if args.align and args.no_refine:
         raise ValueError("--align and --no-refine exclude each other: aligned plans land on the exact pose")
     if args.regime is None:  # --agility alone keeps its meaning from before the regimes: the 0.25 m unit
         args.regime = "agile" if args.agility is not None else DEFAULT_REGIME
@@ -162,7 +164,7 @@ def plan_from_args(args: argparse.Namespace):
     W = units.metric(quad.params.mass, quad.params.inertia)
     refine = not args.no_refine
     not_converged: list[int] = []  # per plan: refined plans that stopped above the pose tolerance
-    if getattr(args, "align", False):
+    if args.align:
         from finetune.aligned import AlignedPlanner
 
         aligned = AlignedPlanner(gen, quad.params, units)
@@ -191,7 +193,7 @@ def plan_from_args(args: argparse.Namespace):
     t0 = time.perf_counter()
     plan = plan_course(course, planner, W, units, replan_fraction=args.replan, seed=args.seed,
                        pass_speed=r.pass_speed_at(args.agility),
-                       waypoint_attitude=getattr(args, "waypoint_attitude", "level"))
+                       waypoint_attitude=args.waypoint_attitude)
     return course, plan, quad, not_converged, time.perf_counter() - t0
 
 
