@@ -30,7 +30,7 @@ SWEEP_KEYS = ("crash_rate", "rms_tracking_error_mean", "max_tracking_error_max",
 
 def fly_courses(gen, agility: float, n_courses: int = 50, *, physics: str = "ideal", seed: int = AGILE_SEED,
                 quad=None, threads: int | None = None, regime="agile", smooth: bool | None = None,
-                aligned: bool = False, waypoint_attitude: str = "level") -> dict:
+                aligned: bool = False, waypoint_attitude: str | None = None) -> dict:
     """Plan and fly ``n_courses`` held-out courses at ``agility`` (module docstring); returns the
     aggregate figures (:data:`SWEEP_KEYS`) and ``courses`` (one dict per course).
 
@@ -39,7 +39,8 @@ def fly_courses(gen, agility: float, n_courses: int = 50, *, physics: str = "ide
     agility); ``smooth`` flies each plan's poly4d fit (``CoursePlan.reference(smooth=True)``; None: the
     regime's choice); ``aligned`` plans with :class:`finetune.aligned.AlignedPlanner` instead of the
     exact-pose refinement (``fallbacks`` in the result: its problems that got the refined plan);
-    ``waypoint_attitude`` how the intermediate waypoints are passed (``se3gym.envs.course.pass_through``)."""
+    ``waypoint_attitude`` how the intermediate waypoints are passed (``se3gym.envs.course.pass_through``;
+    None: the regime's)."""
     import torch
 
     import quad_sim
@@ -55,6 +56,7 @@ def fly_courses(gen, agility: float, n_courses: int = 50, *, physics: str = "ide
     reg = regime if not isinstance(regime, str) else get_regime(regime)
     units, pass_speed = reg.units(agility), reg.pass_speed_at(agility)
     smooth = reg.smooth if smooth is None else bool(smooth)
+    waypoint_attitude = reg.waypoint_attitude if waypoint_attitude is None else waypoint_attitude
     W = units.metric(quad.params.mass, quad.params.inertia)
     gen.eval()
     if aligned:
@@ -125,17 +127,18 @@ def fly_courses(gen, agility: float, n_courses: int = 50, *, physics: str = "ide
 
 
 def speed_sweep(models: dict, agilities, n_courses: int = 50, *, physics: str = "ideal", log=print,
-                regime: str = "agile", aligned: tuple = ()) -> dict:
+                regime: str = "agile", aligned: tuple = (), waypoint_attitude: str | None = None) -> dict:
     """:func:`fly_courses` for every model (name -> Generator) at every agility (on ``regime``'s
-    courses); {name: [results]}; the models named in ``aligned`` also with thrust-aligned plans
-    (``"NAME, aligned"``)."""
+    courses, waypoints passed as ``waypoint_attitude`` says); {name: [results]}; the models named in
+    ``aligned`` also with thrust-aligned plans (``"NAME, aligned"``)."""
     out = {}
     runs = [(name, gen, False) for name, gen in models.items()] + \
         [(f"{name}, aligned", models[name], True) for name in aligned if name in models]
     for name, gen, al in runs:
         out[name] = []
         for a in agilities:
-            r = fly_courses(gen, float(a), n_courses, physics=physics, regime=regime, aligned=al)
+            r = fly_courses(gen, float(a), n_courses, physics=physics, regime=regime, aligned=al,
+                            waypoint_attitude=waypoint_attitude)
             r.pop("courses_detail")
             out[name].append(r)
             log(f"{name} agility {a:g}: crash rate {r['crash_rate']:.2f}, rms {1e3 * r['rms_tracking_error_mean']:.1f} mm, "

@@ -20,18 +20,23 @@ positions and ``h`` its heading (the world x, y of the body x axis) held near th
 heading is free for the alignment and would otherwise wander), ``band`` the collective thrust's excess
 beyond ``[thrust_min_weight m g, thrust_max]`` (a plan that aligns by dropping into a near free fall asks
 for body rates that grow like ``1 / f``) and ``r(c) = log(gT^-1 g_hat_T(c))`` the terminal pose residual
-(the boundary twists stay exact by the completion). It takes ``iterations`` Gauss-Newton steps on the
-KKT system of the linearised problem (Jacobians by forward-mode autograd: 54 unknowns, ~270
-residuals; the landing's 6-row Jacobian by reverse mode), then minimum-norm
-Gauss-Newton steps on ``r`` alone until ``|r| <= pose_tol`` (the landing). A problem whose result is not
-finite, does not land, or is not better aligned than ``c_0`` gets ``c_0`` back (counted in
+(the boundary twists stay exact by the completion). A segment that ends at rest gets six more
+equality rows, ``d^2 v / dt^2 = d^3 v / dt^3 = 0`` at ``T`` (``hover_ends``): there the translation's
+jerk and snap are ``R`` times these, and a quadrotor at rest with zero body rate and angular
+acceleration needs both zero (without them the plans stop with ~150 m/s^3 of jerk, and the flights
+saturated their rotors in the last 40 ms of almost every sprint course). It takes ``iterations``
+Gauss-Newton steps on the KKT system of the linearised problem (Jacobians by forward-mode autograd: 54
+unknowns, ~270 residuals; the landing's Jacobian by reverse mode), then minimum-norm Gauss-Newton steps
+on the equality rows alone until their norm is ``<= pose_tol`` (the landing). A problem whose result is
+not finite, does not land, or is not better aligned than ``c_0`` gets ``c_0`` back (counted in
 :attr:`AlignedPlanner.fallbacks`).
 
-On the 50 held-out sprint courses at agility 4 (ideal physics, the shipped sprint model;
-``assets/FINETUNE.md``) this takes the planned-vs-flown attitude error from 12.8 to 4.6 deg at the same
-durations and speed, at 2.5 % rotor saturation against 0.96 % (the aligned plans tilt in and out faster
-at the waypoints, where the courses ask for a level vehicle with zero body rate). ``se3gym fly --align``
-and ``se3gym finetune eval --aligned`` use it; it costs 0.15-0.3 s per segment on one CPU thread.
+On the 50 held-out sprint courses at the sprint regime's setting (agility 4.2, waypoints tilted into
+the turn, ideal physics, the shipped sprint model; ``assets/FINETUNE.md``) this takes the planned-vs-flown
+attitude error from 11.9 to 4.6 deg at the same durations and speed (1.54 m/s), at 0.86 % rotor
+saturation against 0.74 % and 1.6 mm tracking RMS against 3.8. It is the sprint regime's default
+(``se3gym fly``; ``--no-align`` for the refinement) and ``se3gym finetune eval --aligned`` measures it; it
+costs 0.15-0.3 s per segment on one CPU thread.
 """
 from __future__ import annotations
 
@@ -60,18 +65,21 @@ class AlignConfig:
         points: collocation intervals.
         iterations: Gauss-Newton steps on the aligned problem; land_iterations: most landing steps.
         eps: coefficient damping (keeps the KKT matrix regular) [-].
-        pose_tol: landing tolerance on ``|r|`` (plain norm, planning units).
+        pose_tol: landing tolerance on ``|r|`` (plain norm, planning units; with the hover rows).
+        hover_ends: a segment that ends at rest (zero twist and twist derivative) ends in a flat hover:
+            the translation's jerk and snap vanish there (equality rows beside the pose).
     """
 
     w_position: float = 1.0
     w_heading: float = 1.0
     w_thrust: float = 10.0
-    thrust_min_weight: float = 0.3
+    thrust_min_weight: float = 0.8
     points: int = 32
     iterations: int = 4
     land_iterations: int = 10
     eps: float = 1.0e-6
     pose_tol: float = 1.0e-9
+    hover_ends: bool = True
 
     def __post_init__(self) -> None:
         for name in ("w_position", "w_heading", "w_thrust", "thrust_min_weight", "eps", "pose_tol"):
@@ -158,9 +166,18 @@ class AlignedPlanner:
             a = self.gen.coefficients(x.reshape(shape), bd, T, log_g)
             return TwistPolynomial._trusted(a, T.expand(a.shape[:-2]))
 
+        # a segment that ends at rest ends in a flat hover: with v, dv/dt and omega zero there, the
+        # translation's jerk and snap are R d2v/dt2 and R d3v/dt3, so these vanish at T (6 more equality rows)
+        hover = cfg.hover_ends and not bool(bd.xiT.any()) and not bool(bd.dxiT.any())
+        n_eq = 12 if hover else 6
+        j = torch.arange(self.gen.cfg.degree + 1, dtype=c0.dtype, device=c0.device)
+        falling = torch.stack((j * (j - 1), j * (j - 1) * (j - 2)))  # d^k tau^j / dtau^k at tau = 1, k = 2, 3
+
         def parts(x: Tensor) -> tuple[Tensor, object, Tensor]:
             p = plan_of(x)
             r = se3.log(g_inv @ p.end_pose(n_steps), check=False).reshape(-1)
+            if hover:  # in normalised time: T^k v^(k)(T), k = 2, 3
+                r = torch.cat((r, (p.normalized[0, 3:, None, :] * falling).sum(-1).T.reshape(-1)))
             return r, quad_state(units.poly_from_planning(p), R0[None], lim, P), p.poses(P)[..., :3, 3].reshape(-1)
 
         def angle_deg(st) -> float:
@@ -185,11 +202,11 @@ class AlignedPlanner:
                 # (torch's forward-mode decompositions script themselves with the deprecated torch.jit)
                 warnings.filterwarnings("ignore", message=r".*torch\.jit\.script.* is deprecated", category=FutureWarning)
                 J = torch.autograd.functional.jacobian(residual, x, vectorize=True, strategy="forward-mode")
-            Jp, Jo = J[:6], J[6:]
-            K = torch.zeros(nx + 6, nx + 6, dtype=x.dtype, device=x.device)
+            Jp, Jo = J[:n_eq], J[n_eq:]
+            K = torch.zeros(nx + n_eq, nx + n_eq, dtype=x.dtype, device=x.device)
             K[:nx, :nx] = Jo.T @ Jo + cfg.eps * eye
             K[:nx, nx:], K[nx:, :nx] = Jp.T, Jp
-            rhs = torch.cat((-(Jo.T @ f[6:] + cfg.eps * (x - x0)), -f[:6]))
+            rhs = torch.cat((-(Jo.T @ f[n_eq:] + cfg.eps * (x - x0)), -f[:n_eq]))
             try:
                 step = torch.linalg.solve(K, rhs)[:nx]
             except torch.linalg.LinAlgError:  # a degenerate linearisation: keep what there is (or fall back)
@@ -200,12 +217,12 @@ class AlignedPlanner:
             f = residual(x)
         pose_of = lambda y: parts(y)[0]  # noqa: E731
         for _ in range(cfg.land_iterations):
-            if not bool(torch.isfinite(f[:6]).all()) or float(f[:6].norm()) <= cfg.pose_tol:
+            if not bool(torch.isfinite(f[:n_eq]).all()) or float(f[:n_eq].norm()) <= cfg.pose_tol:
                 break
             with torch.enable_grad():
                 Jp = torch.autograd.functional.jacobian(pose_of, x, vectorize=True)
             try:
-                x = x - Jp.T @ torch.linalg.solve(Jp @ Jp.T, f[:6])
+                x = x - Jp.T @ torch.linalg.solve(Jp @ Jp.T, f[:n_eq])
             except torch.linalg.LinAlgError:
                 break
             f = residual(x)

@@ -65,7 +65,12 @@ def build_parser(p: argparse.ArgumentParser) -> None:
     e.add_argument("--agile-courses", type=int_range(0), default=50,
                    help="held-out courses of 2-6 waypoints flown at --agility (0: none)")
     e.add_argument("--agility", type=float, default=None,
-                   help="agility of the agile (or sprint) flights (default: the regime's, 3.5 or 4)")
+                   help="agility of the agile (or sprint) flights (default: the regime's, 3.5 or 4.2)")
+    from se3gym.envs.course import WAYPOINT_ATTITUDES
+
+    e.add_argument("--waypoint-attitude", choices=WAYPOINT_ATTITUDES, default=None,
+                   help="how the agile (or sprint) courses' intermediate waypoints are passed, for every model "
+                        "(se3gym fly --waypoint-attitude; default: the regime's, thrust for sprint, level otherwise)")
     e.add_argument("--sweep", default="1,2,3,3.5,4,5,6",
                    help="agility settings of the speed sweep, comma-separated ('none': no sweep)")
     e.add_argument("--sweep-courses", type=int_range(1), default=50, help="courses per model and sweep point")
@@ -124,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
         if any(not (math.isfinite(a) and a > 0) for a in sweep + [args.agility]):
             raise ValueError(f"agility settings must be finite numbers > 0, got --agility {args.agility}, --sweep {args.sweep}")
         extra, reserved = {}, ("pretrained", "stage1", "stage2", "stage2 (realistic)", "pretrained, aligned",
-                                 "stage2, aligned")
+                                 "stage2, aligned", "stage2, aligned (realistic)")
         for item in args.extra:
             name, sep, path = item.partition("=")
             if not sep or not name or not path or name in reserved or name in extra:
@@ -153,7 +158,8 @@ def run(args: argparse.Namespace) -> int:
         payload = evaluate_checkpoints(paths, n_problems=args.problems, waypoints=tuple(args.waypoints),
                                        data=data, limits=limits, out_dir=args.out_dir, agile_courses=args.agile_courses, agility=args.agility,
                                        sweep=sweep, sweep_courses=args.sweep_courses, physics=args.physics,
-                                       regime=args.regime, stem=stem, aligned=args.aligned)
+                                       regime=args.regime, stem=stem, aligned=args.aligned,
+                                       waypoint_attitude=args.waypoint_attitude)
         if args.json:
             print(json.dumps({k: payload[k] for k in ("results", "targets")}, default=float))
         return 0

@@ -94,7 +94,8 @@ def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, wa
                          data: QuadDataConfig | None = None, out_dir: str | Path | None = None,
                          limits: QuadLimits | None = None, log=print, *, agile_courses: int = 0,
                          agility: float = 3.5, sweep=(), sweep_courses: int = 50, physics: str = "ideal",
-                         regime: str = "agile", stem: str = "finetune", aligned: bool = False) -> dict:
+                         regime: str = "agile", stem: str = "finetune", aligned: bool = False,
+                         waypoint_attitude: str | None = None) -> dict:
     """Evaluate each checkpoint of ``paths`` (name -> file); write ``STEM.{md,json}`` (and with
     a ``sweep``, ``STEM_sweep.png``) under ``out_dir`` (None: do not write). Returns the payload.
 
@@ -102,7 +103,9 @@ def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, wa
     settings (``sweep_courses`` courses each) are :mod:`finetune.agile`'s, under ``physics``, on the
     courses and planning units of ``regime`` (``se3gym.envs.units.REGIMES``); ``aligned`` adds the
     agile flights of the pretrained model and stage 2 planned by :class:`finetune.aligned.AlignedPlanner`
-    (rows ``"pretrained, aligned"`` and ``"stage2, aligned"``) and stage 2 so in the sweep."""
+    (rows ``"pretrained, aligned"`` and ``"stage2, aligned"``, with ideal physics also
+    ``"stage2, aligned (realistic)"``) and stage 2 so in the sweep; every course's
+    waypoints are passed as ``waypoint_attitude`` says (None: the regime's)."""
     import quad_sim
     from se3gym.results import machine_info
 
@@ -135,30 +138,41 @@ def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, wa
     if agile_courses or sweep:
         from finetune.agile import AGILE_SEED, fly_courses, speed_sweep, sweep_plot
 
+        from se3gym.envs.units import regime as get_regime
+
+        waypoint_attitude = waypoint_attitude or get_regime(regime).waypoint_attitude
         payload["agile"] = {"agility": agility, "regime": regime, "physics": physics, "courses": agile_courses,
-                            "seed": AGILE_SEED, "results": {}}
+                            "seed": AGILE_SEED, "waypoint_attitude": waypoint_attitude, "results": {}}
+        fly = lambda gen, **kw: fly_courses(gen, agility, agile_courses, regime=regime,  # noqa: E731
+                                            waypoint_attitude=waypoint_attitude, **kw)
         for name, gen in models.items():
             if agile_courses:
-                r = fly_courses(gen, agility, agile_courses, physics=physics, regime=regime)
+                r = fly(gen, physics=physics)
                 payload["agile"]["results"][name] = r
                 log(f"{name} at agility {agility:g}: crash rate {r['crash_rate']:.2f}, rms "
                     f"{1e3 * r['rms_tracking_error_mean']:.1f} mm, attitude error {r['attitude_error_deg_mean']:.2f} deg")
         if agile_courses and "stage2" in models and physics == "ideal":  # the targets' model in the lab world too
-            r = fly_courses(models["stage2"], agility, agile_courses, physics="realistic", regime=regime)
+            r = fly(models["stage2"], physics="realistic")
             payload["agile"]["results"]["stage2 (realistic)"] = r
             log(f"stage2 at agility {agility:g}, realistic physics: crash rate {r['crash_rate']:.2f}, rms "
                 f"{1e3 * r['rms_tracking_error_mean']:.1f} mm")
         for name in ("pretrained", "stage2") if aligned else ():
             if name in models:
-                r = fly_courses(models[name], agility, agile_courses, physics=physics, regime=regime, aligned=True)
+                r = fly(models[name], physics=physics, aligned=True)
                 payload["agile"]["results"][f"{name}, aligned"] = r
                 log(f"{name}, thrust-aligned plans, at agility {agility:g}: crash rate {r['crash_rate']:.2f}, "
                     f"attitude error {r['attitude_error_deg_mean']:.2f} deg, saturation {100 * r['saturation_share_mean']:.2f} %")
+        if aligned and "stage2" in models and physics == "ideal":  # and so in the lab world
+            r = fly(models["stage2"], physics="realistic", aligned=True)
+            payload["agile"]["results"]["stage2, aligned (realistic)"] = r
+            log(f"stage2, thrust-aligned plans, realistic physics: crash rate {r['crash_rate']:.2f}, rms "
+                f"{1e3 * r['rms_tracking_error_mean']:.1f} mm")
         payload["agile"]["targets"] = agile_targets(payload["agile"]["results"])
         if sweep:
             payload["sweep"] = {"agility": list(sweep), "courses": sweep_courses, "physics": physics,
                                 "results": speed_sweep(models, sweep, sweep_courses, physics=physics, log=log,
-                                                       regime=regime, aligned=("stage2",) if aligned else ())}
+                                                       regime=regime, aligned=("stage2",) if aligned else (),
+                                                       waypoint_attitude=waypoint_attitude)}
     if out_dir is not None:
         from se3gym.results import write_results
 
@@ -166,6 +180,10 @@ def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, wa
             payload["sweep"]["png"] = sweep_plot(payload["sweep"]["results"], Path(out_dir) / f"{stem}_sweep.png")
         write_results(Path(out_dir), stem, payload, markdown(payload))
     return payload
+
+
+_PASSED = {"level": "level (`--waypoint-attitude level`)",
+           "thrust": "tilted into the turn (`--waypoint-attitude thrust`)"}
 
 
 def agile_targets(res: dict) -> dict:
@@ -261,9 +279,9 @@ def markdown(payload: dict) -> str:
                   "last column `realistic` where named so)", "",
                   f"{ag['courses']} held-out random courses of 2-6 waypoints (seeds {ag['seed']}..; legs "
                   f"{reg.leg[0]:g}-{reg.leg[1]:g} m, planning length unit {reg.length_unit:g} m, "
-                  f"{reg.pass_speed_at(ag['agility']):.3g} m/s through the waypoints), planned as "
-                  f"`se3gym fly --regime {reg.name} --agility {ag['agility']:g}` plans them (refined) and flown together "
-                  "in a `BatchSimulator`. "
+                  f"{reg.pass_speed_at(ag['agility']):.3g} m/s through the waypoints, passed "
+                  f"{_PASSED[ag.get('waypoint_attitude', 'level')]}), planned as `se3gym fly --regime {reg.name} "
+                  f"--agility {ag['agility']:g} --no-align` plans them (refined) and flown together in a `BatchSimulator`. "
                   "`align_deg`: angle between the plan's body z and the thrust direction its translation needs; "
                   "`attitude_error_deg`: planned vs flown attitude; errors in m, times in s, speeds in m/s "
                   "(tracking, saturation and attitude over the courses that did not crash)."

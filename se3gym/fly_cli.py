@@ -1,9 +1,10 @@
 """``se3gym fly``: plan a waypoint course with the generator and fly it in MuJoCo.
 
-By default: a seeded random racing course of 6 waypoints in the sprint regime (agility 4 on the
+By default: a seeded random racing course of 6 waypoints in the sprint regime (agility 4.2 on the
 0.5 m planning unit, ``se3gym.envs.units.REGIMES``), planned segment by segment with the generator
-fine-tuned for that regime (``assets/generator_quad_sprint.pt``) plus exact-pose refinement, fitted
-with the Crazyflie's poly4d pieces and flown by the geometric SE(3) controller on the
+fine-tuned for that regime (``assets/generator_quad_sprint.pt``), each plan solved onto the exact pose
+with its attitude aligned to the thrust (``finetune.aligned``), its waypoints passed tilted into the
+turn, fitted with the Crazyflie's poly4d pieces and flown by the geometric SE(3) controller on the
 Crazyflie-class model, recorded to ``flight.rrd``; a summary table, and with ``--json`` a last line
 of JSON.
 """
@@ -40,8 +41,9 @@ def add_course_args(p: argparse.ArgumentParser) -> None:
                         "is given, as before regimes existed): its planning units, random-course legs, pass "
                         "speed and fine-tuned model. gentle: agility 1, 0.25 m unit, legs 0.35-0.6 m (<= 0.5 m/s); "
                         "agile: the same courses at agility 3.5 (<= 1.75 m/s, 12 m/s^2); sprint: racing courses (legs "
-                        "1-1.5 m whose horizontal direction turns <= 60 deg, 1.6 m/s through the waypoints) at agility 4 "
-                        "on the 0.5 m unit (<= 4 m/s, 32 m/s^2 in the planning limits), flown as their poly4d fit")
+                        "1-1.5 m whose horizontal direction turns <= 60 deg, 1.68 m/s through the waypoints, tilted into "
+                        "the turn) at agility 4.2 on the 0.5 m unit (<= 4.2 m/s, 35 m/s^2 in the planning limits), "
+                        "planned thrust-aligned, flown as their poly4d fit")
     p.add_argument("--checkpoint", default="auto",
                    help="generator checkpoint: 'auto' (default: the regime's fine-tuned model; with the 0.25 m unit "
                         "'agile' at --agility >= 2, else 'stage2'), 'sprint' (assets/generator_quad_sprint.pt), "
@@ -54,18 +56,17 @@ def add_course_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-refine", action="store_true", help="fly the raw network plans (no exact-pose refinement)")
     from se3gym.envs.course import WAYPOINT_ATTITUDES
 
-    p.add_argument("--waypoint-attitude", choices=WAYPOINT_ATTITUDES, default="level",
-                   help="how intermediate waypoints (without given twists) are passed: 'level' (default), or "
-                        "'thrust': tilted with the acceleration of the turn through them, with the body rates that "
-                        "turn needs (se3gym.envs.course.pass_through); sprint, agility 4, 50 courses: rotor "
-                        "saturation 0.48 %% instead of 0.96 %% (attitude error 10.9 deg instead of 12.8), with "
-                        "--align 1.56 %% instead of 2.5 %% (3.8 deg instead of 4.6)")
-    p.add_argument("--align", action="store_true",
-                   help="thrust-aligned planning (finetune.aligned): instead of the exact-pose refinement's minimum-norm "
-                        "correction, each plan is solved onto the exact pose with its attitude turned to the thrust "
-                        "its translation needs (the attitude the vehicle flies), its translation and heading held "
-                        "near the network's; 0.15-0.3 s per segment. Sprint, agility 4, 50 courses: planned-vs-flown "
-                        "attitude error 4.6 deg instead of 12.8, at 2.5 %% rotor saturation instead of 0.96 %%")
+    p.add_argument("--waypoint-attitude", choices=WAYPOINT_ATTITUDES, default=None,
+                   help="how intermediate waypoints (without given twists) are passed: 'level', or 'thrust': tilted "
+                        "with the acceleration of the turn through them, with the body rates that turn needs "
+                        "(se3gym.envs.course.pass_through); default: the regime's (thrust for sprint, level otherwise)")
+    p.add_argument("--align", action=argparse.BooleanOptionalAction, default=None,
+                   help="thrust-aligned planning (finetune.aligned; default: the regime's, on for sprint): instead of "
+                        "the exact-pose refinement's minimum-norm correction, each plan is solved onto the exact pose "
+                        "with its attitude turned to the thrust its translation needs (the attitude the vehicle "
+                        "flies), its translation and heading held near the network's, a flat hover at a rest end; "
+                        "0.15-0.3 s per segment. Sprint regime, 50 held-out courses: planned-vs-flown attitude error "
+                        "4.6 deg instead of 11.9 with --no-align, at 0.86 %% rotor saturation against 0.74 %%")
     p.add_argument("--agility", type=float, default=None,
                    help="planning time unit 1/agility (default: the regime's): speeds x agility (<= 0.5 m/s at 1 "
                         "with the 0.25 m unit), accelerations x agility^2 (<= 1 m/s^2), body rates x agility "
@@ -149,6 +150,10 @@ def plan_from_args(args: argparse.Namespace):
     if args.regime is None:  # --agility alone keeps its meaning from before the regimes: the 0.25 m unit
         args.regime = "agile" if args.agility is not None else DEFAULT_REGIME
     r = regime(args.regime)
+    if args.align is None:  # the regime's, except that raw plans (--no-refine) are not aligned
+        args.align = r.align and not args.no_refine
+    if args.waypoint_attitude is None:
+        args.waypoint_attitude = r.waypoint_attitude
     if args.agility is None:
         args.agility = r.agility
     if not (np.isfinite(args.agility) and args.agility > 0):
@@ -315,8 +320,9 @@ def plot_flight(log, goals: np.ndarray, path: Path, plan_poses=None, attitude_de
     import matplotlib.pyplot as plt
 
     with_att = plan_poses is not None
-    fig = plt.figure(figsize=(14 if with_att else 10, 4.6))
-    ax = fig.add_subplot(1, 3 if with_att else 2, 1, projection="3d")
+    fig = plt.figure(figsize=(15 if with_att else 10.5, 4.8))
+    grid = fig.add_gridspec(1, 3 if with_att else 2, width_ratios=(1.5, 1, 1) if with_att else (1.5, 1), wspace=0.3)
+    ax = fig.add_subplot(grid[0], projection="3d")
     ref = log.ref_position
     ax.plot(*ref.T, "--", color="0.5", lw=1, label="plan")
     ax.plot(*log.position.T, color="tab:blue", lw=1.5, label="flown")
@@ -339,7 +345,7 @@ def plot_flight(log, goals: np.ndarray, path: Path, plan_poses=None, attitude_de
     pts = np.vstack([log.position, ref, goals[:, :3, 3]])
     ax.set_box_aspect(np.maximum(np.ptp(pts, axis=0), 0.35 * np.ptp(pts, axis=0).max()))  # near-equal metres (a flat course keeps some height)
     ax.legend(loc="upper left", fontsize=8)
-    ax2 = fig.add_subplot(1, 3 if with_att else 2, 2)
+    ax2 = fig.add_subplot(grid[1])
     ax2.plot(log.t, 1e3 * log.position_error_norm, color="tab:blue")
     ax2.set_xlabel("time [s]"), ax2.set_ylabel("position error [mm]")
     ax2.set_title(f"RMS {1e3 * log.rms_position_error:.2f} mm, max {1e3 * log.max_position_error:.2f} mm")
@@ -347,12 +353,12 @@ def plot_flight(log, goals: np.ndarray, path: Path, plan_poses=None, attitude_de
     if with_att:
         att = attitude_deg if attitude_deg is not None else \
             np.degrees(log.planned_vs_flown_attitude(plan_poses[0], plan_poses[1][:, :3, :3]))
-        ax3 = fig.add_subplot(1, 3, 3)
+        ax3 = fig.add_subplot(grid[2])
         ax3.plot(log.t, att, color="tab:purple")
         ax3.set_xlabel("time [s]"), ax3.set_ylabel("planned vs flown attitude [deg]")
         ax3.set_title(f"attitude error mean {att.mean():.2f} deg, max {att.max():.2f} deg")
         ax3.grid(alpha=0.3)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.02, right=0.98, bottom=0.12, top=0.9)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

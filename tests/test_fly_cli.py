@@ -55,12 +55,14 @@ def test_fly_on_shipped_defaults(tmp_path):
                 "plan_ms_per_segment", "crashed"):
         assert key in res
     assert res["waypoints_reached"] == res["waypoints"] == 6
-    # the sprint regime, its model, its poly4d reference: a racing course at quadrotor speed, not a crawl
-    assert not res["crashed"] and (res["regime"], res["agility"], res["checkpoint"]) == ("sprint", 4.0, "sprint")
+    # the sprint regime, its model, its poly4d reference, thrust-aligned plans through tilted waypoints:
+    # a racing course at quadrotor speed, not a crawl, flown with the attitude it was planned with
+    assert not res["crashed"] and (res["regime"], res["agility"], res["checkpoint"]) == ("sprint", 4.2, "sprint")
+    assert (res["align"], res["waypoint_attitude"], res["align_fallbacks"]) == (True, "thrust", 0)
     assert res["reference"] == "poly4d" and res["mean_speed"] > 1.5 and res["max_speed"] > 1.8
     assert 0 < res["rms_tracking_error"] <= res["max_tracking_error"] < 0.05
+    assert res["attitude_error_deg"] < 8.0 and res["saturation_share"] < 0.02
     assert res["total_time"] > 0 and res["plan_ms_per_segment"] > 0
-    assert res["refine_not_converged"] == 0  # every refined plan reached its pose tolerance
     assert f"wrote {tmp_path / 'flight.rrd'}" in out.stdout.splitlines()
     counts = _chunks(tmp_path / "flight.rrd")
     assert any("body" in e for e in counts) and sum(counts.values()) > 100
@@ -104,16 +106,17 @@ def test_bad_course_is_a_clear_error(tmp_path, untrained_checkpoint, course, msg
 
 
 def test_fly_align_flies_the_planned_attitude(tmp_path):
-    """``--align``: the same course with thrust-aligned plans reaches every waypoint, every plan
-    aligned, and the flown attitude follows the plan's several times closer than with the refined
-    plans (the durations unchanged)."""
+    """Thrust-aligned plans (the sprint regime's default; ``--no-align``: the exact-pose refinement):
+    the same course reaches every waypoint, every plan aligned, and the flown attitude follows the
+    plan's several times closer than with the refined plans (the durations unchanged)."""
     runs = {}
-    for flag in ((), ("--align",)):
+    for flag in ((), ("--no-align",)):
         out = _run("fly", "--json", "--waypoints", "3", "--no-rrd", *flag, cwd=tmp_path)
         assert out.returncode == 0, out.stderr
-        runs[bool(flag)] = json.loads(out.stdout.strip().splitlines()[-1])
+        runs[not flag] = json.loads(out.stdout.strip().splitlines()[-1])
     a, r = runs[True], runs[False]
     assert a["align"] and not r["align"] and a["align_fallbacks"] == 0 and a["waypoints_reached"] == 3
+    assert r["refine_not_converged"] == 0  # every refined plan reached its pose tolerance
     assert a["attitude_error_deg"] < 0.6 * r["attitude_error_deg"], (a["attitude_error_deg"], r["attitude_error_deg"])
     assert a["total_time"] == pytest.approx(r["total_time"], rel=1e-6)  # (its float64 copy of the model)
     assert a["plan_terminal_error_max"] < 1e-5
@@ -121,12 +124,13 @@ def test_fly_align_flies_the_planned_attitude(tmp_path):
     assert out.returncode == 2 and "exclude each other" in out.stderr and "Traceback" not in out.stderr
 
 
-def test_fly_thrust_waypoints(tmp_path):
-    """``--waypoint-attitude thrust``: every waypoint reached, the plans land on the tilted goals."""
-    out = _run("fly", "--json", "--waypoints", "3", "--no-rrd", "--waypoint-attitude", "thrust", cwd=tmp_path)
+def test_fly_level_waypoints(tmp_path):
+    """``--waypoint-attitude level`` (the sprint regime passes them tilted into the turn by default):
+    every waypoint reached, the plans land on the level goals."""
+    out = _run("fly", "--json", "--waypoints", "3", "--no-rrd", "--waypoint-attitude", "level", cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     res = json.loads(out.stdout.strip().splitlines()[-1])
-    assert res["waypoint_attitude"] == "thrust" and res["waypoints_reached"] == 3 and not res["crashed"]
+    assert res["waypoint_attitude"] == "level" and res["waypoints_reached"] == 3 and not res["crashed"]
     assert res["plan_terminal_error_max"] < 1e-5 and res["rms_tracking_error"] < 0.02
 
 

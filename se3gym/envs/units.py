@@ -195,6 +195,10 @@ class Regime:
         smooth: fly a course's poly4d fit (``CoursePlan.reference(smooth=True)``), as the vehicle
             would fly an upload, instead of the segments as planned: at the sprint regime's speeds the
             step in body rate where segments meet saturates the rotors.
+        waypoint_attitude: how ``se3gym fly`` passes intermediate waypoints by default
+            (``se3gym.envs.course.WAYPOINT_ATTITUDES``: ``"level"``, or ``"thrust"``, tilted into the turn).
+        align: ``se3gym fly`` plans with thrust-aligned plans by default (``finetune.aligned``) instead of
+            the exact-pose refinement.
     """
 
     name: str
@@ -205,6 +209,8 @@ class Regime:
     checkpoint: str
     max_bend: float | None = None
     smooth: bool = False
+    waypoint_attitude: str = "level"
+    align: bool = False
 
     def units(self, agility: float | None = None) -> PlanningUnits:
         """The planning units at ``agility`` (None: the regime's)."""
@@ -228,14 +234,16 @@ class Regime:
 
 #: The shipped flight regimes. ``gentle``: today's first regime (<= 0.5 m/s, 1 m/s^2); ``agile``: the
 #: same courses 3.5x faster; ``sprint``: racing courses (legs of 1-1.5 m whose azimuth turns by at most
-#: 60 deg from leg to leg, 1.6 m/s through the waypoints) at agility 4 with a 0.5 m length unit.
+#: 60 deg from leg to leg, 1.68 m/s through the waypoints, tilted into the turn) at agility 4.2 with a 0.5 m
+#: length unit, planned thrust-aligned (the 1.6 m/s at agility 4 of the models' first evaluation, 5 % faster:
+#: the setting where the issue's mean course speed of 1.5 m/s is reached).
 REGIMES = {
     "gentle": Regime(name="gentle", agility=1.0, length_unit=QUAD_LENGTH_UNIT, leg=(0.35, 0.6), pass_speed=0.15,
                      checkpoint="stage2"),
     "agile": Regime(name="agile", agility=3.5, length_unit=QUAD_LENGTH_UNIT, leg=(0.35, 0.6), pass_speed=0.525,
                     checkpoint="agile"),
-    "sprint": Regime(name="sprint", agility=4.0, length_unit=SPRINT_LENGTH_UNIT, leg=(1.0, 1.5), pass_speed=1.6,
-                     checkpoint="sprint", max_bend=math.pi / 3, smooth=True),
+    "sprint": Regime(name="sprint", agility=4.2, length_unit=SPRINT_LENGTH_UNIT, leg=(1.0, 1.5), pass_speed=1.68,
+                     checkpoint="sprint", max_bend=math.pi / 3, smooth=True, waypoint_attitude="thrust", align=True),
 }
 
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from se3gym.envs.course import MAX_LEG, Course, check_twist_limits, max_segment, random_course
+from se3gym.envs.course import MAX_LEG, WAYPOINT_ATTITUDES, Course, check_twist_limits, max_segment, random_course
 from se3gym.envs.synthesis import plan_course
 from se3gym.envs.units import QUAD_LENGTH_UNIT, REGIMES, PlanningUnits, regime
 from se3gym.envs.waypoints import WaypointsConfig
@@ -55,7 +55,11 @@ def test_regimes_pose_their_flights():
         assert agile.pass_speed_at(a) == pytest.approx(0.15 * a)
         assert agile.units(a) == PlanningUnits.agile(a)
     assert gentle.units() == PlanningUnits() and gentle.checkpoint == "stage2"
-    assert sprint.units().length == 0.5 and sprint.units().agility == 4.0
+    assert sprint.units().length == 0.5 and sprint.units().agility == 4.2
+    # sprint at 4.2: the planning-unit pass speed of the models' first evaluation (1.6 m/s at agility 4)
+    assert sprint.pass_speed_at(4.0) == pytest.approx(1.6) and sprint.pass_speed_at() == pytest.approx(1.68)
+    assert (sprint.waypoint_attitude, sprint.align) == ("thrust", True)
+    assert all((r.waypoint_attitude, r.align) == ("level", False) for r in (agile, gentle))
     # every regime's legs fit its length unit, and its pass speed is inside the generator's limits
     for r in REGIMES.values():
         assert r.leg[1] <= max_segment(r.length_unit)
@@ -66,6 +70,7 @@ def test_regimes_pose_their_flights():
         assert cfg.length_unit == r.length_unit and cfg.max_bend == r.max_bend
         course = r.course(4, seed=1)
         check_twist_limits(course, Limits(), u)
+        assert r.waypoint_attitude in WAYPOINT_ATTITUDES and isinstance(r.align, bool)
     with pytest.raises(ValueError, match="known: gentle, agile, sprint"):
         regime("fast")
 

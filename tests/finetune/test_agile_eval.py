@@ -57,20 +57,24 @@ def test_sweep_table_and_plot(tmp_path):
 
 
 def test_sprint_courses_fly_the_smoothed_reference_of_their_regime(shipped):
-    """regime="sprint": long racing legs on the 0.5 m unit, flown as their poly4d fit by default; the
-    figures are those of the smoothed flight of the same plan."""
+    """regime="sprint": long racing legs on the 0.5 m unit, flown as their poly4d fit and passed tilted
+    into the turn by default; the figures are those of the smoothed flight of the same plan."""
     from finetune.agile import AGILE_SEED
     from se3gym.envs.synthesis import plan_course
     from se3gym.envs.units import regime
 
     r = fly_courses(shipped, 4.0, 2, regime="sprint")
     assert r["regime"] == "sprint" and r["smooth"] is True and r["infeasible_plans"] == 0
+    assert r["waypoint_attitude"] == "thrust" and r["aligned"] is False
     raw = fly_courses(shipped, 4.0, 2, regime="sprint", smooth=False)
     assert raw["smooth"] is False and raw["course_time_mean"] == pytest.approx(r["course_time_mean"])
     reg = regime("sprint")
     units, quad = reg.units(4.0), quad_sim.Quadrotor.crazyflie()
     plan = plan_course(reg.course(2, seed=AGILE_SEED), lambda bd, W: shipped.plan(bd, W, refine=True, warn=False),
-                       units.metric(quad.params.mass, quad.params.inertia), units, pass_speed=reg.pass_speed_at(4.0))
+                       units.metric(quad.params.mass, quad.params.inertia), units, pass_speed=reg.pass_speed_at(4.0),
+                       waypoint_attitude="thrust")
     log = quad_sim.fly(plan.reference(dt=0.01, smooth=True), quad, rng=np.random.default_rng(AGILE_SEED))
     assert r["courses_detail"][0]["rms_tracking_error"] == pytest.approx(log.rms_position_error, rel=1e-9)
+    level = fly_courses(shipped, 4.0, 2, regime="sprint", waypoint_attitude="level")
+    assert level["waypoint_attitude"] == "level" and level["rms_tracking_error_mean"] != r["rms_tracking_error_mean"]
     assert np.linalg.norm(np.diff(log.position, axis=0), axis=1).sum() > 1.0  # a leg of 1-1.5 m

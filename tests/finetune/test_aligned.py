@@ -65,10 +65,49 @@ def test_aligned_plans_land_exactly_and_turn_to_the_thrust(sprint):
         before, after = _angle_deg(refined, R0, units, lim), _angle_deg(poly, R0, units, lim)
         assert after < 0.5 * before, (before, after)
         assert aligned.last[0]["align_deg_after"] < aligned.last[0]["align_deg_before"]
-        # the translation stays the network's (within a few cm of a 1-1.5 m leg)
+        # the translation stays the network's (within a few cm of a 1-1.5 m leg; the last segment's stop
+        # is reshaped into a hover: within 10 cm)
+        rest = not bool(bd.xiT.any() or bd.dxiT.any())
         dp = (poly.poses(32)[..., :3, 3] - refined.poses(32)[..., :3, 3]).norm(dim=-1).max() * units.length
-        assert float(dp) < 0.05, float(dp)
+        assert float(dp) < (0.10 if rest else 0.05), float(dp)
+    assert rest  # (the course ends at rest: the last segment had the hover rows)
     assert plan.terminal_errors().max() < 1e-6
+
+
+def _end_jerk_snap(poly, units):
+    """The world-frame jerk [m/s^3] and snap [m/s^4] at the end of a planning-unit plan, by a degree-6
+    least-squares fit of its last positions (finite differences of the flown quantity, not the formula)."""
+    si = units.poly_from_planning(poly)
+    n = 4000
+    p = si.poses(n)[0, -41:, :3, 3].numpy()
+    T = float(si.T[0])
+    t = np.linspace(T - 40 * T / n, T, 41) - T
+    c = np.polynomial.polynomial.polyfit(t, p, 6)  # (7, 3): p(T + t) = sum_k c_k t^k
+    return 6 * c[3], 24 * c[4]
+
+
+def test_a_segment_ending_at_rest_ends_in_a_flat_hover(sprint):
+    """At a rest end the aligned plan's translation has zero jerk and snap (the hover rows), so a
+    quadrotor arriving there needs no body rate or angular acceleration; without the rows the plan
+    stops with a large jerk (what saturated the rotors at the end of the sprint courses)."""
+    reg, units, quad, gen, W = sprint
+    _, seen = _segments(sprint, lambda bd, W_, R0: gen.plan(bd, W_, refine=True, warn=False), waypoints=2)
+    bd, W_, R0 = seen[-1]
+    assert not bool(bd.xiT.any() or bd.dxiT.any())
+    hover = AlignedPlanner(gen, quad.params, units)(bd, W_, R0=R0)
+    plain = AlignedPlanner(gen, quad.params, units, AlignConfig(hover_ends=False))(bd, W_, R0=R0)
+    tau1 = torch.tensor([1.0], dtype=torch.float64)
+    for order in (2, 3):  # the rows themselves: d^k v / dt^k at T
+        assert float(hover.twist(tau=tau1, order=order)[0, 0, 3:].abs().max()) < 1e-7
+    j, s = _end_jerk_snap(hover, units)
+    j0, s0 = _end_jerk_snap(plain, units)
+    assert np.abs(j).max() < 0.05 and np.abs(s).max() < 5.0, (j, s)  # m/s^3, m/s^4 (fit error)
+    assert np.abs(j0).max() > 20.0, j0  # the plain plan's stop (~100 m/s^3)
+    # a segment ending in motion gets no hover rows: the same plan either way
+    bd1, W1, R1 = seen[0]
+    torch.testing.assert_close(AlignedPlanner(gen, quad.params, units)(bd1, W1, R0=R1).normalized,
+                               AlignedPlanner(gen, quad.params, units, AlignConfig(hover_ends=False))(bd1, W1, R0=R1).normalized,
+                               rtol=0, atol=0)
 
 
 def test_a_plan_that_does_not_improve_falls_back_to_the_refined_plan(sprint):
