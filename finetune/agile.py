@@ -3,8 +3,9 @@
 :func:`fly_courses` plans ``n`` held-out random courses of 2-6 waypoints with a generator at an
 agility on a flight regime's courses (``se3gym.envs.units.REGIMES``: its planning length unit, legs,
 bends and pass-through speed scaled to the agility; speeds x agility, durations / agility), as
-``se3gym fly --regime`` does (exact-pose refinement; the regime's reference, the plan or its poly4d
-fit), and flies them all at once in
+``se3gym fly --regime`` does (the regime's planning, exact-pose refinement or thrust-aligned, its
+waypoint attitude and its reference, the plan or its poly4d fit; each may be chosen), and flies them
+all at once in
 a :class:`quad_sim.BatchSimulator` under a physics preset (each course its own seeded generator).
 Per model it reports what a user who planned an SE(3) motion gets: crash rate, tracking RMS and
 max, rotor saturation share, the plan's thrust-axis misalignment (angle between the planned body z
@@ -30,7 +31,7 @@ SWEEP_KEYS = ("crash_rate", "rms_tracking_error_mean", "max_tracking_error_max",
 
 def fly_courses(gen, agility: float, n_courses: int = 50, *, physics: str = "ideal", seed: int = AGILE_SEED,
                 quad=None, threads: int | None = None, regime="agile", smooth: bool | None = None,
-                aligned: bool = False, waypoint_attitude: str | None = None) -> dict:
+                aligned: bool | None = None, waypoint_attitude: str | None = None) -> dict:
     """Plan and fly ``n_courses`` held-out courses at ``agility`` (module docstring); returns the
     aggregate figures (:data:`SWEEP_KEYS`) and ``courses`` (one dict per course).
 
@@ -38,7 +39,8 @@ def fly_courses(gen, agility: float, n_courses: int = 50, *, physics: str = "ide
     the pass-through speed (scaled to ``agility``); ``"agile"``: 0.25 m, legs 0.35-0.6 m, 0.15 m/s x
     agility); ``smooth`` flies each plan's poly4d fit (``CoursePlan.reference(smooth=True)``; None: the
     regime's choice); ``aligned`` plans with :class:`finetune.aligned.AlignedPlanner` instead of the
-    exact-pose refinement (``fallbacks`` in the result: its problems that got the refined plan);
+    exact-pose refinement (``fallbacks`` in the result: its problems that got the refined plan; None:
+    the regime's choice);
     ``waypoint_attitude`` how the intermediate waypoints are passed (``se3gym.envs.course.pass_through``;
     None: the regime's)."""
     import torch
@@ -57,6 +59,7 @@ def fly_courses(gen, agility: float, n_courses: int = 50, *, physics: str = "ide
     units, pass_speed = reg.units(agility), reg.pass_speed_at(agility)
     smooth = reg.smooth if smooth is None else bool(smooth)
     waypoint_attitude = reg.waypoint_attitude if waypoint_attitude is None else waypoint_attitude
+    aligned = reg.align if aligned is None else bool(aligned)
     W = units.metric(quad.params.mass, quad.params.inertia)
     gen.eval()
     if aligned:

@@ -4,8 +4,8 @@ A quadrotor pushes along its body z axis, so along any flown path its attitude f
 translation needs (differential flatness): ``b3 || a + g e3``. The generator plans an SE(3) motion, and
 its attitude ``R(t)`` is only as aligned as the network learnt (stage 2). The flights refine every plan
 onto the exact terminal pose, and that minimum-norm correction in the coefficients does not care about
-the alignment: it undoes much of it (12.2 deg plan alignment in the sprint regime, against 7.9 deg
-unrefined).
+the alignment: it undoes much of it (sprint courses at agility 4 through level waypoints: 12.2 deg
+plan alignment, against 7.9 deg unrefined).
 
 :class:`AlignedPlanner` replaces that correction. From the network's refined plan ``c_0`` it solves, per
 problem, over the free coefficients ``c`` at the plan's duration
@@ -109,7 +109,8 @@ class AlignedPlanner:
         fallbacks: problems that got the refined plan back (not finite, not landed, not better aligned).
         planned: problems planned.
         last: per-problem figures of the last call: ``align_deg_before``, ``align_deg_after`` (mean
-            angle between body z and the desired force at the collocation points), ``fallback``.
+            angle between body z and the desired force at the collocation points), ``fallback``,
+            ``pose_residual`` and ``hover_residual`` (the norms of the landed equality rows).
     """
 
     #: :func:`se3gym.envs.synthesis.plan_course` passes ``R0=`` to planners that set this.
@@ -120,7 +121,8 @@ class AlignedPlanner:
             gen = copy.deepcopy(gen).double()
         if gen.cfg.variant != "hard":
             raise ValueError(f"AlignedPlanner needs a generator of the 'hard' variant (its completion keeps the boundary "
-                             f"twists exact at any coefficients), got {gen.cfg.variant!r}")
+                             f"twists exact at any coefficients), got {gen.cfg.variant!r} (se3gym fly / export: "
+                             f"--no-align plans with the exact-pose refinement)")
         self.gen, self.units = gen.eval(), units
         self.cfg = AlignConfig() if config is None else config
         self.limits = QuadLimits.from_params(params)
@@ -232,6 +234,6 @@ class AlignedPlanner:
         ok = bool(torch.isfinite(x).all()) and bool(torch.isfinite(r).all()) and float(r.norm()) <= cfg.pose_tol \
             and after < before
         rec = {"align_deg_before": before, "align_deg_after": after if ok else before, "fallback": not ok,
-               "pose_residual": float(r.norm())}
+               "pose_residual": float(r[:6].norm()), "hover_residual": float(r[6:].norm()) if hover else 0.0}
         return (x.reshape(shape)[0] if ok else c0[0]).detach(), rec
 

@@ -20,6 +20,8 @@ import math
 from se3gym.cli import HelpFormatter, int_range
 from se3gym.paths import ASSETS
 
+DEFAULT_SWEEP = "1,2,3,3.5,4,5,6"  # finetune eval --sweep (the regime's agility is added)
+
 
 def build_parser(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="stage", required=True, metavar="{stage1,stage2,eval}")
@@ -71,16 +73,17 @@ def build_parser(p: argparse.ArgumentParser) -> None:
     e.add_argument("--waypoint-attitude", choices=WAYPOINT_ATTITUDES, default=None,
                    help="how the agile (or sprint) courses' intermediate waypoints are passed, for every model "
                         "(se3gym fly --waypoint-attitude; default: the regime's, thrust for sprint, level otherwise)")
-    e.add_argument("--sweep", default="1,2,3,3.5,4,5,6",
-                   help="agility settings of the speed sweep, comma-separated ('none': no sweep)")
+    e.add_argument("--sweep", default=None,
+                   help="agility settings of the speed sweep, comma-separated ('none': no sweep; default "
+                        f"{DEFAULT_SWEEP} and the regime's agility)")
     e.add_argument("--sweep-courses", type=int_range(1), default=50, help="courses per model and sweep point")
     e.add_argument("--physics", choices=("ideal", "realistic", "windy"), default="ideal",
                    help="physics preset of the agile flights and the sweep")
     e.add_argument("--out-dir", default="runs/finetune_eval", help="where STEM.{md,json} and STEM_sweep.png go (STEM: finetune, or finetune_sprint with --regime sprint)")
     e.add_argument("--aligned", action="store_true",
                    help="also fly the pretrained model and stage 2 with thrust-aligned plans (se3gym fly --align; "
-                        "finetune.aligned) on the agile courses (rows 'pretrained, aligned' and 'stage2, aligned'), and stage 2 "
-                        "so in the speed sweep")
+                        "finetune.aligned) on the agile courses (rows 'pretrained, aligned', 'stage2, aligned' and, with "
+                        "ideal physics, 'stage2, aligned (realistic)'), and stage 2 so in the speed sweep")
     e.add_argument("--json", action="store_true", help="print the payload as a last line of JSON")
     e.add_argument("--force", action="store_true", help="replace the results (finetune.* or finetune_sprint.*) in docs/results/")
 
@@ -125,6 +128,9 @@ def run(args: argparse.Namespace) -> int:
         args.stage2 = args.stage2 or str(ASSETS / CHECKPOINTS[s2])
         if args.config is None and config is not None:
             args.config = str(ASSETS / "configs" / config)
+        if args.sweep is None:  # the default settings and the regime's own
+            args.sweep = ",".join(f"{a:g}" for a in sorted({float(a) for a in DEFAULT_SWEEP.split(",")}
+                                                          | {regime(args.regime).agility}))
         sweep = [] if args.sweep.strip().lower() == "none" else [float(a) for a in args.sweep.split(",") if a.strip()]
         if any(not (math.isfinite(a) and a > 0) for a in sweep + [args.agility]):
             raise ValueError(f"agility settings must be finite numbers > 0, got --agility {args.agility}, --sweep {args.sweep}")

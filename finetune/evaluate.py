@@ -93,13 +93,13 @@ def flight_metrics(gen: Generator, waypoints: list[int], quad=None, units: Plann
 def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, waypoints=(2, 3, 4, 5, 6),
                          data: QuadDataConfig | None = None, out_dir: str | Path | None = None,
                          limits: QuadLimits | None = None, log=print, *, agile_courses: int = 0,
-                         agility: float = 3.5, sweep=(), sweep_courses: int = 50, physics: str = "ideal",
+                         agility: float | None = None, sweep=(), sweep_courses: int = 50, physics: str = "ideal",
                          regime: str = "agile", stem: str = "finetune", aligned: bool = False,
                          waypoint_attitude: str | None = None) -> dict:
     """Evaluate each checkpoint of ``paths`` (name -> file); write ``STEM.{md,json}`` (and with
     a ``sweep``, ``STEM_sweep.png``) under ``out_dir`` (None: do not write). Returns the payload.
 
-    ``agile_courses`` held-out courses flown at ``agility`` and the speed ``sweep`` over agility
+    ``agile_courses`` held-out courses flown at ``agility`` (None: the regime's) and the speed ``sweep`` over agility
     settings (``sweep_courses`` courses each) are :mod:`finetune.agile`'s, under ``physics``, on the
     courses and planning units of ``regime`` (``se3gym.envs.units.REGIMES``); ``aligned`` adds the
     agile flights of the pretrained model and stage 2 planned by :class:`finetune.aligned.AlignedPlanner`
@@ -141,18 +141,19 @@ def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, wa
         from se3gym.envs.units import regime as get_regime
 
         waypoint_attitude = waypoint_attitude or get_regime(regime).waypoint_attitude
+        agility = get_regime(regime).agility if agility is None else agility
         payload["agile"] = {"agility": agility, "regime": regime, "physics": physics, "courses": agile_courses,
                             "seed": AGILE_SEED, "waypoint_attitude": waypoint_attitude, "results": {}}
         fly = lambda gen, **kw: fly_courses(gen, agility, agile_courses, regime=regime,  # noqa: E731
                                             waypoint_attitude=waypoint_attitude, **kw)
         for name, gen in models.items():
             if agile_courses:
-                r = fly(gen, physics=physics)
+                r = fly(gen, physics=physics, aligned=False)
                 payload["agile"]["results"][name] = r
                 log(f"{name} at agility {agility:g}: crash rate {r['crash_rate']:.2f}, rms "
                     f"{1e3 * r['rms_tracking_error_mean']:.1f} mm, attitude error {r['attitude_error_deg_mean']:.2f} deg")
         if agile_courses and "stage2" in models and physics == "ideal":  # the targets' model in the lab world too
-            r = fly(models["stage2"], physics="realistic")
+            r = fly(models["stage2"], physics="realistic", aligned=False)
             payload["agile"]["results"]["stage2 (realistic)"] = r
             log(f"stage2 at agility {agility:g}, realistic physics: crash rate {r['crash_rate']:.2f}, rms "
                 f"{1e3 * r['rms_tracking_error_mean']:.1f} mm")
@@ -275,20 +276,23 @@ def markdown(payload: dict) -> str:
         from se3gym.envs.units import regime as get_regime
 
         reg = get_regime(ag.get("regime", "agile"))
-        lines += ["", f"## {reg.name.capitalize()} flights (agility {ag['agility']:g}, `{ag['physics']}` physics; the "
-                  "last column `realistic` where named so)", "",
+        lines += ["", f"## {reg.name.capitalize()} flights (agility {ag['agility']:g}, `{ag['physics']}` physics; "
+                  "`realistic` in the columns named so)", "",
                   f"{ag['courses']} held-out random courses of 2-6 waypoints (seeds {ag['seed']}..; legs "
                   f"{reg.leg[0]:g}-{reg.leg[1]:g} m, planning length unit {reg.length_unit:g} m, "
                   f"{reg.pass_speed_at(ag['agility']):.3g} m/s through the waypoints, passed "
                   f"{_PASSED[ag.get('waypoint_attitude', 'level')]}), planned as `se3gym fly --regime {reg.name} "
-                  f"--agility {ag['agility']:g} --no-align` plans them (refined) and flown together in a `BatchSimulator`. "
+                  f"--agility {ag['agility']:g} --waypoint-attitude {ag.get('waypoint_attitude', 'level')} --no-align` "
+                  "plans them (refined) and flown together in a `BatchSimulator`. "
                   "`align_deg`: angle between the plan's body z and the thrust direction its translation needs; "
                   "`attitude_error_deg`: planned vs flown attitude; errors in m, times in s, speeds in m/s "
                   "(tracking, saturation and attitude over the courses that did not crash)."
                   + (" Columns `, aligned`: the same courses with thrust-aligned plans (`se3gym fly --align`, "
                      "`finetune.aligned`): each plan solved onto the exact pose with its attitude turned to the thrust "
-                     "its translation needs." if any(n.endswith(", aligned") for n in an) else ""), "",
-                  markdown_table(["metric"] + an, [[k] + [ag["results"][n][k] for n in an] for k in SWEEP_KEYS]), "",
+                     "its translation needs; `fallbacks`: its problems that got the refined plan back."
+                     if any(", aligned" in n for n in an) else ""), "",
+                  markdown_table(["metric"] + an, [[k] + [ag["results"][n].get(k, 0) for n in an]
+                                                   for k in SWEEP_KEYS + ("fallbacks",)]), "",
                   "Targets (issue 19, at this setting): " + (", ".join(f"{k} = {v}" for k, v in ag["targets"].items())
                                                              or "-")]
     sw = payload.get("sweep")

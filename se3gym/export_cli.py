@@ -77,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
     err = {k: np.abs(pieces.evaluate(t, k) - v).max(0) for k, v in ((0, values), (1, vel), (2, acc)) if v is not None}
     summary = {"csv": str(path), "source": args.source, "pieces": pieces.n_pieces, "duration": pieces.duration,
                "align": bool(args.align), "align_fallbacks": int(sum(not_converged)) if args.align else 0,
+               "waypoint_attitude": args.waypoint_attitude, "regime": args.regime, "agility": args.agility,
                "upload_bytes": 132 * pieces.n_pieces,  # the firmware's float32 poly4d: 4 + 4 x 8 floats
                "position_error_max": float(err[0][:3].max()), "yaw_error_max_deg": float(np.degrees(err[0][3])),
                "velocity_error_max": float(err[1][:3].max()),

@@ -122,6 +122,11 @@ def test_fly_align_flies_the_planned_attitude(tmp_path):
     assert a["plan_terminal_error_max"] < 1e-5
     out = _run("fly", "--align", "--no-refine", "--no-rrd", cwd=tmp_path)
     assert out.returncode == 2 and "exclude each other" in out.stderr and "Traceback" not in out.stderr
+    # --no-refine alone flies the raw plans: the regime's alignment does not apply to them
+    out = _run("fly", "--json", "--no-refine", "--waypoints", "1", "--no-rrd", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    raw = json.loads(out.stdout.strip().splitlines()[-1])
+    assert not raw["align"] and not raw["refine"] and raw["waypoint_attitude"] == "thrust"
 
 
 def test_fly_level_waypoints(tmp_path):

@@ -63,10 +63,12 @@ def test_sprint_courses_fly_the_smoothed_reference_of_their_regime(shipped):
     from se3gym.envs.synthesis import plan_course
     from se3gym.envs.units import regime
 
-    r = fly_courses(shipped, 4.0, 2, regime="sprint")
+    r = fly_courses(shipped, 4.0, 2, regime="sprint", aligned=False)
     assert r["regime"] == "sprint" and r["smooth"] is True and r["infeasible_plans"] == 0
     assert r["waypoint_attitude"] == "thrust" and r["aligned"] is False
-    raw = fly_courses(shipped, 4.0, 2, regime="sprint", smooth=False)
+    d = fly_courses(shipped, 4.0, 1, regime="sprint")  # the regime's planning by default: thrust-aligned
+    assert d["aligned"] is True and d["fallbacks"] == 0 and d["crash_rate"] == 0
+    raw = fly_courses(shipped, 4.0, 2, regime="sprint", smooth=False, aligned=False)
     assert raw["smooth"] is False and raw["course_time_mean"] == pytest.approx(r["course_time_mean"])
     reg = regime("sprint")
     units, quad = reg.units(4.0), quad_sim.Quadrotor.crazyflie()
@@ -75,6 +77,6 @@ def test_sprint_courses_fly_the_smoothed_reference_of_their_regime(shipped):
                        waypoint_attitude="thrust")
     log = quad_sim.fly(plan.reference(dt=0.01, smooth=True), quad, rng=np.random.default_rng(AGILE_SEED))
     assert r["courses_detail"][0]["rms_tracking_error"] == pytest.approx(log.rms_position_error, rel=1e-9)
-    level = fly_courses(shipped, 4.0, 2, regime="sprint", waypoint_attitude="level")
+    level = fly_courses(shipped, 4.0, 2, regime="sprint", waypoint_attitude="level", aligned=False)
     assert level["waypoint_attitude"] == "level" and level["rms_tracking_error_mean"] != r["rms_tracking_error_mean"]
     assert np.linalg.norm(np.diff(log.position, axis=0), axis=1).sum() > 1.0  # a leg of 1-1.5 m

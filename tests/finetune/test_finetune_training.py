@@ -179,11 +179,16 @@ def test_cli_stage1_stage2_eval(init, tmp_path, capsys):
     capsys.readouterr()
     assert main(["finetune", "eval", "--regime", "sprint", "--pretrained", init, "--stage1", str(s1), "--stage2", str(s2),
                  "--extra", f"other={s1}", "--problems", "6", "--agile-courses", "2", "--agility", "4",
-                 "--sweep", "4", "--sweep-courses", "1", "--aligned", "--out-dir", str(tmp_path / "sp")]) == 0
+                 "--sweep", "4", "--sweep-courses", "1", "--aligned", "--waypoint-attitude", "level",
+                 "--out-dir", str(tmp_path / "sp")]) == 0
     sp = json.loads((tmp_path / "sp" / "finetune_sprint.json").read_text())
     assert set(sp["results"]) == {"pretrained", "stage1", "stage2", "other"} and sp["waypoints"] == []
-    # --aligned: the pretrained model and stage 2 flown with thrust-aligned plans beside them
-    assert {"pretrained, aligned", "stage2, aligned"} <= set(sp["agile"]["results"])
+    # --aligned: the pretrained model and stage 2 flown with thrust-aligned plans beside them, stage 2
+    # so under realistic physics too; --waypoint-attitude level for every model (sprint's own: thrust)
+    assert {"pretrained, aligned", "stage2, aligned", "stage2, aligned (realistic)"} <= set(sp["agile"]["results"])
+    assert sp["agile"]["waypoint_attitude"] == "level"
+    assert {r["waypoint_attitude"] for r in sp["agile"]["results"].values()} == {"level"}
+    assert sp["agile"]["results"]["stage2, aligned (realistic)"]["physics"] == "realistic"
     assert sp["agile"]["results"]["stage2, aligned"]["aligned"] and not sp["agile"]["results"]["stage2"]["aligned"]
     assert {"aligned_attitude_error_ratio", "aligned_vs_pretrained_aligned_ratio"} <= set(sp["agile"]["targets"])
     assert set(sp["sweep"]["results"]) == {"pretrained", "stage1", "stage2", "other", "stage2, aligned"}
@@ -191,6 +196,7 @@ def test_cli_stage1_stage2_eval(init, tmp_path, capsys):
     assert sp["data"]["length_unit"] == 0.5
     md = (tmp_path / "sp" / "finetune_sprint.md").read_text()
     assert "(sprint chain)" in md and "## Sprint flights (agility 4" in md and "legs 1-1.5 m" in md
+    assert "--waypoint-attitude level --no-align" in md and "| fallbacks |" in md
     assert main(["finetune", "eval", "--extra", "bad", "--out-dir", str(tmp_path / "x")]) == 2
     capsys.readouterr()
     assert main(["finetune", "eval", "--pretrained", init, "--aligned", "--agile-courses", "0", "--sweep", "none",

@@ -97,8 +97,13 @@ def test_export_command_writes_a_flyable_csv(tmp_path, capsys):
     assert main(["export", "--regime", "agile", "--waypoints", "1", "--source", "flown", "--json", "--out", str(tmp_path / "f.csv")]) == 0
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert res["source"] == "flown" and res["position_error_max"] <= 1e-3 and not res["align"]
-    # --align exports the thrust-aligned plans (the same options as se3gym fly) and says so
-    assert main(["export", "--waypoints", "1", "--align", "--json", "--out", str(tmp_path / "a.csv")]) == 0
+    # the sprint regime exports thrust-aligned plans by default (the same options as se3gym fly) and
+    # says so; --no-align the refined ones
+    assert main(["export", "--waypoints", "1", "--json", "--out", str(tmp_path / "a.csv")]) == 0
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert res["align"] and res["align_fallbacks"] == 0 and res["position_error_max"] <= 1e-3
+    assert (res["regime"], res["agility"], res["waypoint_attitude"]) == ("sprint", 4.2, "thrust")
+    assert main(["export", "--waypoints", "1", "--no-align", "--json", "--out", str(tmp_path / "r.csv")]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert not res["align"] and res["position_error_max"] <= 1e-3
     assert main(["export", "--max-piece", "0", "--out", str(tmp_path / "x.csv")]) == 2
