@@ -108,12 +108,16 @@ class TrainConfig(LoopConfig):
             standardization and training range, and its final augmented-Lagrangian multipliers
             (``meta["metrics"]["lambda_*"]``) — continued training of a pretrained model on a new
             schedule. Its config must equal ``[generator]``.
+        family_weights: relative share of the training batch per metric family (``{"WB": 3.0}``; a
+            family not named weighs 1), split over the unlocked cells in proportion (largest
+            remainders; equal weights give the even split). Validation stays even.
     """
 
     curriculum: tuple = DEFAULT_CURRICULUM
     eval_per_cell: int = 16
     stats_problems: int = 4096
     init: str = ""
+    family_weights: dict = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -128,6 +132,17 @@ class TrainConfig(LoopConfig):
         for name in ("eval_per_cell", "stats_problems"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be an int >= 1, got {getattr(self, name)!r}")
+        fw = dict(self.family_weights)
+        for fam, w in fw.items():
+            if fam not in FAMILIES:
+                raise ValueError(f"family_weights: unknown family {fam!r}; known: {', '.join(FAMILIES)}")
+            if not (isinstance(w, (int, float)) and not isinstance(w, bool) and math.isfinite(w) and w >= 0):
+                raise ValueError(f"family_weights[{fam!r}] must be a finite number >= 0, got {w!r}")
+        object.__setattr__(self, "family_weights", {f: float(fw[f]) for f in FAMILIES if f in fw})
+        for f, _, _ in cur:  # every stage's unlocked families must get some of the batch
+            if sum(self.family_weights.get(fam, 1.0) for fam in FAMILIES[:int(f)]) <= 0:
+                raise ValueError(f"family_weights give the families {', '.join(FAMILIES[:int(f)])} of a curriculum "
+                                 "stage no share of the batch (weights sum to 0)")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -204,11 +219,27 @@ def stage_at(cfg: TrainConfig, step: int) -> tuple[int, int]:
     return int(cfg.curriculum[-1][0]), int(cfg.curriculum[-1][1])
 
 
-def draw(cells: list[tuple[str, str]], n: int, data: DataConfig, seed: int, dtype: torch.dtype) -> ProblemSet:
-    """``n`` problems split evenly over ``cells`` (first cells get the remainder), seeded."""
+def split(n: int, weights) -> list[int]:
+    """``n`` split over cells in proportion to ``weights`` (largest remainders, ties to the first
+    cells; equal weights: ``n // len`` each, the first ``n % len`` cells one more)."""
+    w = [float(x) for x in weights]
+    total = sum(w)
+    if not w or total <= 0:
+        raise ValueError(f"split needs weights with a positive sum, got {weights!r}")
+    quota = [n * x / total for x in w]
+    k = [int(math.floor(q + 1e-9)) for q in quota]
+    order = sorted(range(len(w)), key=lambda i: (-(quota[i] - k[i]), i))
+    for i in order[:n - sum(k)]:
+        k[i] += 1
+    return k
+
+
+def draw(cells: list[tuple[str, str]], n: int, data: DataConfig, seed: int, dtype: torch.dtype,
+         family_weights: dict | None = None) -> ProblemSet:
+    """``n`` problems split over ``cells`` (evenly, or by ``family_weights``: :func:`split`), seeded."""
     sets = []
-    for i, (fam, ph) in enumerate(cells):
-        k = n // len(cells) + (1 if i < n % len(cells) else 0)
+    fw = family_weights or {}
+    for (fam, ph), k in zip(cells, split(n, [fw.get(f, 1.0) for f, _ in cells])):
         if k:
             g = torch.Generator().manual_seed(_seed(seed, fam, ph))
             sets.append(sample_problems(fam, ph, k, data, g, dtype))
@@ -286,7 +317,7 @@ def train(run: RunConfig, resume: bool = True, log=print) -> tuple[dict, Generat
     def batch_loss(step: int):
         nf, nph = stage_at(tc, step)
         cells = [(f, p) for f in FAMILIES[:nf] for p in PHASES[:nph]]
-        ps = draw(cells, per_rank, run.data, _seed(tc.seed, step, rank), dtype)
+        ps = draw(cells, per_rank, run.data, _seed(tc.seed, step, rank), dtype, tc.family_weights)
         bd = ps.boundary()
         plan, _ = model(bd, ps.W)
         terms = loss_terms(plan, bd, ps.W, lc, run.generator.limits, run.generator.s, run.generator.variant,

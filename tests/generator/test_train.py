@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from se3gym.generator import Generator
-from se3gym.generator.train import RunConfig, TrainConfig, lr_at, stage_at, train
+from se3gym.generator.train import RunConfig, TrainConfig, draw, lr_at, split, stage_at, train
 from se3gym.paths import ASSETS
 
 
@@ -53,6 +53,29 @@ def test_curriculum_and_schedule():
         TrainConfig(curriculum=[[1, 1, 0.5]])
     with pytest.raises(ValueError, match="families"):
         TrainConfig(curriculum=[[6, 1, 1.0]])
+
+
+def test_family_weights_split_the_batch():
+    """``family_weights``: the batch split in proportion over the unlocked cells (largest remainders),
+    the even split unchanged without them; validation of the weights."""
+    assert split(10, [1, 1, 1]) == [4, 3, 3] and split(512, [1.0] * 15) == [35] * 2 + [34] * 13
+    assert split(10, [1, 3, 1]) == [2, 6, 2] and split(7, [0, 1]) == [0, 7] and sum(split(513, [1, 2, 3])) == 513
+    from se3gym.generator.data import DataConfig, FAMILIES, PHASES
+
+    cells = [(f, p) for f in FAMILIES for p in PHASES[:1]]
+    ps = draw(cells, 60, DataConfig(), 0, torch.float64, {"WB": 3.0, "W0": 0.0})
+    counts = torch.bincount(ps.family, minlength=len(FAMILIES)).tolist()
+    assert counts == [0, 10, 30, 10, 10]  # W0 none, WB three shares
+    even = draw(cells, 60, DataConfig(), 0, torch.float64)
+    assert torch.bincount(even.family).tolist() == [12] * 5
+    torch.testing.assert_close(draw(cells, 60, DataConfig(), 0, torch.float64, {}).W, even.W, rtol=0, atol=0)
+    assert TrainConfig(family_weights={"WCB": 2, "WB": 3}).family_weights == {"WB": 3.0, "WCB": 2.0}
+    with pytest.raises(ValueError, match="unknown family 'WX'"):
+        TrainConfig(family_weights={"WX": 1.0})
+    with pytest.raises(ValueError, match=r"family_weights\['WB'\]"):
+        TrainConfig(family_weights={"WB": -1.0})
+    with pytest.raises(ValueError, match="no share of the batch"):
+        TrainConfig(family_weights={"W0": 0.0}, curriculum=[[1, 1, 0.5], [5, 3, 0.5]])
 
 
 def test_config_file_errors(tmp_path):
