@@ -96,6 +96,15 @@ def test_pretrain_config_is_the_paper_architecture():
     assert (net.width, net.depth, run.train.batch, run.generator.degree) == (384, 4, 512, 12)
     assert 50 <= run.loss.el_points <= 100
     assert run.train.curriculum[0][:2] == (1, 1) and run.train.curriculum[-1][:2] == (5, 3)
+    # the continued runs train the same model on the same loss, each from the export before it
+    chain = ["continue", "continue_weighted", "continue_weighted_2", "continue_weighted_3"]
+    runs = {n: RunConfig.from_toml(ASSETS / "configs" / f"{n}.toml") for n in chain}
+    for name, r in runs.items():
+        assert r.generator == run.generator and r.loss == run.loss, name
+    assert runs["continue_weighted"].train.init == "assets/generator.pt"
+    for a, b in zip(chain[1:], chain[2:]):
+        assert runs[b].train.init == runs[a].train.export, (a, b)
+    assert runs["continue_weighted_3"].train.family_weights == {"WB": 4.0, "WCB": 4.0}
 
 
 def test_training_can_start_from_a_checkpoint(tmp_path):
