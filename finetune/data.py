@@ -32,7 +32,7 @@ from torch import Tensor
 
 from quad_sim.flatness import flat_to_state
 from se3gym.envs.units import PlanningUnits
-from se3gym.generator.data import FAMILIES, PHASES, ProblemSet, rate_score
+from se3gym.generator.data import FAMILIES, PHASES, ProblemSet, rate_score, split
 from se3gym.problem import Limits
 
 _POS_ORDERS = 5  # position, velocity, acceleration, jerk, snap at each end -> degree 9
@@ -219,7 +219,7 @@ def sample_quad_problems(n: int, params, cfg: QuadDataConfig | None = None, seed
     glim = gen_limits or Limits()
     rng = np.random.default_rng(seed)
     u = np.linspace(0.0, 1.0, cfg.check_points)
-    counts = [n // len(cfg.phases) + (1 if i < n % len(cfg.phases) else 0) for i in range(len(cfg.phases))]
+    counts = split(n, [1] * len(cfg.phases))
     parts = []
     for phase, k in zip(cfg.phases, counts):
         if k == 0:  # fewer problems than phases

@@ -125,13 +125,12 @@ def benchmark_problems(family: str, n: int, seed: int, dtype=None):
     the remainder), as one float64 :class:`~se3gym.generator.data.ProblemSet`."""
     import torch
 
-    from se3gym.generator.data import PHASES, DataConfig, ProblemSet, sample_problems
+    from se3gym.generator.data import PHASES, DataConfig, ProblemSet, sample_problems, split
     from se3gym.generator.train import _seed
 
     cfg = dataclasses.replace(DataConfig(), perturbed_copies=0, reverse_pairs=False)
     sets = []
-    for i, ph in enumerate(PHASES):
-        k = n // len(PHASES) + (1 if i < n % len(PHASES) else 0)
+    for ph, k in zip(PHASES, split(n, [1] * len(PHASES))):
         if k:
             g = torch.Generator().manual_seed(_seed(seed, "bench", family, ph))
             sets.append(sample_problems(family, ph, k, cfg, g, dtype or torch.float64))

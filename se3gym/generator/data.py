@@ -199,6 +199,21 @@ class ProblemSet:
         return ProblemSet(**out)
 
 
+def split(n: int, weights) -> list[int]:
+    """``n`` split over cells in proportion to ``weights`` (largest remainders, ties to the first
+    cells; equal weights: ``n // len`` each, the first ``n % len`` cells one more)."""
+    w = [float(x) for x in weights]
+    total = sum(w)
+    if not w or total <= 0:
+        raise ValueError(f"split needs weights with a positive sum, got {weights!r}")
+    quota = [n * x / total for x in w]
+    k = [int(math.floor(q + 1e-9)) for q in quota]
+    order = sorted(range(len(w)), key=lambda i: (-(quota[i] - k[i]), i))
+    for i in order[:n - sum(k)]:
+        k[i] += 1
+    return k
+
+
 def rate_score(xi0: Tensor, xiT: Tensor, dxi0: Tensor, dxiT: Tensor, limits: Limits) -> Tensor:
     """Boundary-rate difficulty score (paper, Metric difficulty) [-].
 

@@ -29,7 +29,7 @@ import torch.distributed as dist
 
 from se3gym.generator import checkpoint as ckpt, loop
 from se3gym.generator.loop import lr_at  # noqa: F401  (the schedule, also imported from here)
-from se3gym.generator.data import FAMILIES, PHASES, DataConfig, ProblemSet, sample_problems
+from se3gym.generator.data import FAMILIES, PHASES, DataConfig, ProblemSet, sample_problems, split
 from se3gym.generator.losses import LossConfig, Multipliers, loss_terms, total_loss
 from se3gym.generator.model import Generator, GeneratorConfig, features
 
@@ -217,21 +217,6 @@ def stage_at(cfg: TrainConfig, step: int) -> tuple[int, int]:
         if step < edge:
             return int(f), int(p)
     return int(cfg.curriculum[-1][0]), int(cfg.curriculum[-1][1])
-
-
-def split(n: int, weights) -> list[int]:
-    """``n`` split over cells in proportion to ``weights`` (largest remainders, ties to the first
-    cells; equal weights: ``n // len`` each, the first ``n % len`` cells one more)."""
-    w = [float(x) for x in weights]
-    total = sum(w)
-    if not w or total <= 0:
-        raise ValueError(f"split needs weights with a positive sum, got {weights!r}")
-    quota = [n * x / total for x in w]
-    k = [int(math.floor(q + 1e-9)) for q in quota]
-    order = sorted(range(len(w)), key=lambda i: (-(quota[i] - k[i]), i))
-    for i in order[:n - sum(k)]:
-        k[i] += 1
-    return k
 
 
 def draw(cells: list[tuple[str, str]], n: int, data: DataConfig, seed: int, dtype: torch.dtype,
