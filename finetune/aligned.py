@@ -33,10 +33,12 @@ not finite, does not land, or is not better aligned than ``c_0`` gets ``c_0`` ba
 
 On the 50 held-out sprint courses at the sprint regime's setting (agility 4.2, waypoints tilted into
 the turn, ideal physics, the shipped sprint model; ``assets/FINETUNE.md``) this takes the planned-vs-flown
-attitude error from 11.9 to 4.6 deg at the same durations and speed (1.54 m/s), at 0.86 % rotor
-saturation against 0.74 % and 1.6 mm tracking RMS against 3.8. It is the sprint regime's default
-(``se3gym fly``; ``--no-align`` for the refinement) and ``se3gym finetune eval --aligned`` measures it; it
-costs 0.15-0.3 s per segment on one CPU thread.
+attitude error from 11.9 to 3.2 deg at the same durations and speed (1.55 m/s), at 0.98 % rotor
+saturation against 0.74 % and 1.6 mm tracking RMS against 3.8 (the pretrained model at that course
+speed: 20 deg). It is the sprint regime's default (``se3gym fly``; ``--no-align`` for the refinement) and
+``se3gym finetune eval --aligned`` measures it; it costs 0.3-0.4 s per segment on one CPU thread. The
+damping ``eps`` is small on purpose: at ``1e-6`` it held the steps near ``c_0`` in directions the
+residuals see only weakly, and the plans stayed 3.5 deg from the thrust (1.7 at ``1e-8`` with 8 steps).
 """
 from __future__ import annotations
 
@@ -64,7 +66,7 @@ class AlignConfig:
         w_thrust: weight of the thrust band [-]; thrust_min_weight: its floor [m g].
         points: collocation intervals.
         iterations: Gauss-Newton steps on the aligned problem; land_iterations: most landing steps.
-        eps: coefficient damping (keeps the KKT matrix regular) [-].
+        eps: coefficient damping (keeps the KKT matrix regular; larger values hold the plan back) [-].
         pose_tol: landing tolerance on ``|r|`` (plain norm, planning units; with the hover rows).
         hover_ends: a segment that ends at rest (zero twist and twist derivative) ends in a flat hover:
             the translation's jerk and snap vanish there (equality rows beside the pose).
@@ -75,9 +77,9 @@ class AlignConfig:
     w_thrust: float = 10.0
     thrust_min_weight: float = 0.8
     points: int = 32
-    iterations: int = 4
+    iterations: int = 8
     land_iterations: int = 10
-    eps: float = 1.0e-6
+    eps: float = 1.0e-8
     pose_tol: float = 1.0e-9
     hover_ends: bool = True
 

@@ -174,6 +174,9 @@ def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, wa
                                 "results": speed_sweep(models, sweep, sweep_courses, physics=physics, log=log,
                                                        regime=regime, aligned=("stage2",) if aligned else (),
                                                        waypoint_attitude=waypoint_attitude)}
+            if agile_courses:  # (the same physics)
+                payload["agile"]["targets"].update(same_speed_targets(payload["agile"]["results"],
+                                                                      payload["sweep"]["results"]))
     if out_dir is not None:
         from se3gym.results import write_results
 
@@ -201,6 +204,38 @@ def agile_targets(res: dict) -> dict:
         if a0:
             out["aligned_vs_pretrained_aligned_ratio"] = (a0["attitude_error_deg_mean"]
                                                           / max(a2["attitude_error_deg_mean"], 1e-12))
+    return out
+
+
+def at_speed(results: list[dict], speed: float, key: str = "attitude_error_deg_mean") -> float:
+    """``key`` of a model's sweep ``results`` (one :func:`finetune.agile.fly_courses` result per agility)
+    at mean flown speed ``speed`` [m/s], linear between the two sweep points around it; NaN outside the
+    flown speeds (points where every course crashed have no speed and do not count)."""
+    pts = sorted((r["mean_speed_mean"], r[key]) for r in results
+                 if math.isfinite(r["mean_speed_mean"]) and math.isfinite(r[key]))
+    if not pts or not math.isfinite(speed) or not pts[0][0] <= speed <= pts[-1][0]:
+        return math.nan
+    v, y = zip(*pts)
+    return float(np.interp(speed, v, y))
+
+
+def same_speed_targets(res: dict, sweep: dict) -> dict:
+    """The attitude-error target with the durations taken out: stage 2's attitude error (refined, and
+    thrust-aligned where flown) against the pretrained model's at stage 2's own mean course speed, the
+    pretrained figure read off its speed sweep (:func:`at_speed`); stage 2's longer plans fly slower at
+    one agility setting, so the ratio at one setting counts some of the gain that the durations buy."""
+    out, p0 = {}, sweep.get("pretrained")
+    if not p0:
+        return out
+    for name, prefix in (("stage2", ""), ("stage2, aligned", "aligned_")):
+        r = res.get(name)
+        if not r:
+            continue
+        ref = at_speed(p0, r["mean_speed_mean"])  # (NaN where not measurable: every course crashed, or too fast)
+        ratio = ref / max(r["attitude_error_deg_mean"], 1e-12) if math.isfinite(ref) else math.nan
+        out[f"{prefix}pretrained_attitude_error_at_same_speed"] = ref
+        out[f"{prefix}attitude_error_ratio_same_speed"] = ratio
+        out[f"{prefix}attitude_error_5x_lower_same_speed"] = bool(ratio >= 5.0)
     return out
 
 

@@ -65,8 +65,8 @@ def add_course_args(p: argparse.ArgumentParser) -> None:
                         "the exact-pose refinement's minimum-norm correction, each plan is solved onto the exact pose "
                         "with its attitude turned to the thrust its translation needs (the attitude the vehicle "
                         "flies), its translation and heading held near the network's, a flat hover at a rest end; "
-                        "0.15-0.3 s per segment. Sprint regime, 50 held-out courses: planned-vs-flown attitude error "
-                        "4.6 deg instead of 11.9 with --no-align, at 0.86 %% rotor saturation against 0.74 %%")
+                        "0.3-0.4 s per segment. Sprint regime, 50 held-out courses: planned-vs-flown attitude error "
+                        "3.2 deg instead of 11.9 with --no-align, at 0.98 %% rotor saturation against 0.74 %%")
     p.add_argument("--agility", type=float, default=None,
                    help="planning time unit 1/agility (default: the regime's): speeds x agility (<= 0.5 m/s at 1 "
                         "with the 0.25 m unit), accelerations x agility^2 (<= 1 m/s^2), body rates x agility "

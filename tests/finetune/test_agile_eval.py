@@ -80,3 +80,25 @@ def test_sprint_courses_fly_the_smoothed_reference_of_their_regime(shipped):
     level = fly_courses(shipped, 4.0, 2, regime="sprint", waypoint_attitude="level", aligned=False)
     assert level["waypoint_attitude"] == "level" and level["rms_tracking_error_mean"] != r["rms_tracking_error_mean"]
     assert np.linalg.norm(np.diff(log.position, axis=0), axis=1).sum() > 1.0  # a leg of 1-1.5 m
+
+
+def test_same_speed_ratio_reads_the_pretrained_sweep_at_stage2s_speed():
+    """The attitude-error target without the durations: stage 2 is compared with the pretrained model
+    at stage 2's own mean speed, read off the pretrained sweep (linear between its points)."""
+    from finetune.evaluate import at_speed, same_speed_targets
+
+    pts = [{"mean_speed_mean": v, "attitude_error_deg_mean": e} for v, e in ((0.5, 2.0), (1.0, 10.0), (1.5, 20.0))]
+    crashed = {"mean_speed_mean": math.nan, "attitude_error_deg_mean": math.nan}
+    assert at_speed(pts + [crashed], 1.25) == pytest.approx(15.0)
+    assert at_speed(list(reversed(pts)), 0.5) == pytest.approx(2.0)
+    assert math.isnan(at_speed(pts, 1.6)) and math.isnan(at_speed([crashed], 1.0))
+    res = {"stage2": {"mean_speed_mean": 1.25, "attitude_error_deg_mean": 5.0},
+           "stage2, aligned": {"mean_speed_mean": 1.0, "attitude_error_deg_mean": 1.0},
+           "pretrained": {"mean_speed_mean": 1.5, "attitude_error_deg_mean": 20.0}}
+    t = same_speed_targets(res, {"pretrained": pts})
+    # at one setting the refined stage 2 would be 4x (20 / 5); at its own speed the pretrained model has 15
+    assert t["pretrained_attitude_error_at_same_speed"] == pytest.approx(15.0)
+    assert t["attitude_error_ratio_same_speed"] == pytest.approx(3.0) and not t["attitude_error_5x_lower_same_speed"]
+    assert t["aligned_attitude_error_ratio_same_speed"] == pytest.approx(10.0)
+    assert t["aligned_attitude_error_5x_lower_same_speed"]
+    assert same_speed_targets(res, {}) == {}

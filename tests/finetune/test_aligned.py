@@ -74,6 +74,23 @@ def test_aligned_plans_land_exactly_and_turn_to_the_thrust(sprint):
     assert plan.terminal_errors().max() < 1e-6
 
 
+def test_the_default_steps_converge_where_the_former_damping_held_them_back(sprint):
+    """8 steps at damping 1e-8 (the defaults) against the former 4 steps at 1e-6: the damping kept the
+    steps near the refined plan in directions the residuals see weakly, and the plans ~2x further from
+    the thrust (held-out sprint courses: 3.5 -> 1.7 deg plan alignment, 4.6 -> 3.2 deg attitude error)."""
+    reg, units, quad, gen, W = sprint
+    lim = QuadLimits.from_params(quad.params)
+    assert AlignConfig().iterations == 8 and AlignConfig().eps == 1e-8
+    now, former = AlignedPlanner(gen, quad.params, units), AlignedPlanner(gen, quad.params, units,
+                                                                          AlignConfig(iterations=4, eps=1e-6))
+    _, seen = _segments(sprint, now)
+    a_now = [_angle_deg(now(bd, W_, R0=R0), R0, units, lim) for bd, W_, R0 in seen]
+    a_former = [_angle_deg(former(bd, W_, R0=R0), R0, units, lim) for bd, W_, R0 in seen]
+    assert now.fallbacks == former.fallbacks == 0
+    assert np.mean(a_now) < 0.7 * np.mean(a_former), (a_now, a_former)
+    assert all(n < f for n, f in zip(a_now, a_former)), (a_now, a_former)
+
+
 def _end_jerk_snap(poly, units):
     """The world-frame jerk [m/s^3] and snap [m/s^4] at the end of a planning-unit plan, by a degree-6
     least-squares fit of its last positions (finite differences of the flown quantity, not the formula)."""

@@ -191,6 +191,8 @@ def test_cli_stage1_stage2_eval(init, tmp_path, capsys):
     assert sp["agile"]["results"]["stage2, aligned (realistic)"]["physics"] == "realistic"
     assert sp["agile"]["results"]["stage2, aligned"]["aligned"] and not sp["agile"]["results"]["stage2"]["aligned"]
     assert {"aligned_attitude_error_ratio", "aligned_vs_pretrained_aligned_ratio"} <= set(sp["agile"]["targets"])
+    # with a sweep, the same-speed comparison (the pretrained sweep read at stage 2's own speed)
+    assert {"attitude_error_ratio_same_speed", "aligned_attitude_error_ratio_same_speed"} <= set(sp["agile"]["targets"])
     assert set(sp["sweep"]["results"]) == {"pretrained", "stage1", "stage2", "other", "stage2, aligned"}
     assert sp["agile"]["regime"] == "sprint" and sp["agile"]["results"]["stage2"]["smooth"] is True
     assert sp["data"]["length_unit"] == 0.5
