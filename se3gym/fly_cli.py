@@ -40,9 +40,9 @@ def add_course_args(p: argparse.ArgumentParser) -> None:
                    help=f"flight regime (se3gym.envs.units.REGIMES; default {DEFAULT_REGIME}, or agile when --agility "
                         "is given, as before regimes existed): its planning units, random-course legs, pass "
                         "speed and fine-tuned model. gentle: agility 1, 0.25 m unit, legs 0.35-0.6 m (<= 0.5 m/s); "
-                        "agile: the same courses at agility 3.5 (<= 1.75 m/s, 12 m/s^2); sprint: racing courses (legs "
+                        "agile: the same courses at agility 3.5 (<= 1.75 m/s, 12 m/s^2, 10.5 rad/s); sprint: racing courses (legs "
                         "1-1.5 m whose horizontal direction turns <= 60 deg, 1.68 m/s through the waypoints, tilted into "
-                        "the turn) at agility 4.2 on the 0.5 m unit (<= 4.2 m/s, 35 m/s^2 in the planning limits), "
+                        "the turn) at agility 4.2 on the 0.5 m unit (<= 4.2 m/s, 35 m/s^2, 12.6 rad/s in the planning limits), "
                         "planned thrust-aligned, flown as their poly4d fit")
     p.add_argument("--checkpoint", default="auto",
                    help="generator checkpoint: 'auto' (default: the regime's fine-tuned model; with the 0.25 m unit "
@@ -71,7 +71,8 @@ def add_course_args(p: argparse.ArgumentParser) -> None:
                    help="planning time unit 1/agility (default: the regime's): speeds x agility (<= 0.5 m/s at 1 "
                         "with the 0.25 m unit), accelerations x agility^2 (<= 1 m/s^2), body rates x agility "
                         "(<= 3 rad/s), durations / agility; 3.5 with the 0.25 m unit reaches 1.75 m/s, 12 m/s^2, "
-                        "10.5 rad/s; the pass speed scales with it")
+                        "10.5 rad/s, and 4.2 with the sprint regime's 0.5 m unit 4.2 m/s, 35 m/s^2, 12.6 rad/s; the pass speed "
+                        "scales with it")
 
 
 def build_parser(p: argparse.ArgumentParser) -> None:

@@ -8,6 +8,13 @@ terminal twist data). All 5 x 3 x n problems go through the generator in a singl
 each cell the candidate whose end pose is closest to the nominal goal (metric-weighted
 ``||log(g_goal^-1 g_hat)||_W^2``) is selected. Written: a PNG grid (rows: families, columns: phases),
 a Rerun recording with every primitive, and JSON + Markdown of the selection errors.
+
+The library is planned in the generator's planning units. ``--agility A`` (with ``--length-unit L``,
+or ``--regime`` for a flight regime's pair) reports it in SI at that setting
+(``se3gym.envs.units.PlanningUnits``: positions x L, durations / A, speeds x L A, accelerations
+x L A^2, body rates x A): the same problems, posed for a vehicle that flies them A times faster; the
+envelope the generator's limits reach there is printed and written with the results. The selection
+error stays the dimensionless planning-unit one.
 """
 from __future__ import annotations
 
@@ -29,6 +36,16 @@ def build_parser(p: argparse.ArgumentParser) -> None:
                    help="size of the terminal perturbations: pose std [rad, units] and twist std as a fraction of the limits")
     p.add_argument("--out", type=Path, default=Path("runs/primitives"), help="output folder")
     p.add_argument("--stem", default="primitives", help="file stem of the outputs")
+    p.add_argument("--agility", type=float, default=None,
+                   help="report the library in SI at this agility (planning time unit 1/agility [s]): durations / "
+                        "agility, speeds x agility, accelerations x agility^2, body rates x agility; on the 0.25 m "
+                        "unit agility 1 reaches 0.5 m/s, 1 m/s^2, 3 rad/s and 3.5 reaches 1.75 m/s, 12 m/s^2, "
+                        "10.5 rad/s (default: planning units)")
+    p.add_argument("--length-unit", type=float, default=None,
+                   help="planning length unit [m] of --agility (default 0.25, the gentle and agile regimes')")
+    p.add_argument("--regime", default=None,
+                   help="report the library in SI at a flight regime's agility and length unit "
+                        "(se3gym.envs.units.REGIMES: gentle, agile, sprint; --agility overrides its agility)")
     p.add_argument("--no-rrd", action="store_true", help="do not write the Rerun recording")
     p.add_argument("--force", action="store_true", help="replace the outputs in a protected folder (docs/results/)")
 
@@ -69,6 +86,21 @@ def sample_library(n: int, seed: int, perturb: float, dtype=None):
     return stacked, goal, FAMILIES, PHASES
 
 
+def library_units(agility: float | None, length_unit: float | None, regime_name: str | None):
+    """The :class:`se3gym.envs.units.PlanningUnits` the library is reported in, or None (planning
+    units): ``regime_name``'s pair, ``agility`` and ``length_unit`` overriding it (length default
+    0.25 m); a length unit alone is refused (it needs an agility)."""
+    from se3gym.envs.units import QUAD_LENGTH_UNIT, PlanningUnits, regime
+
+    if regime_name is None and agility is None:
+        if length_unit is not None:
+            raise ValueError("--length-unit needs --agility (or --regime): the SI report is at an agility setting")
+        return None
+    base = regime(regime_name).units() if regime_name is not None else PlanningUnits(length=QUAD_LENGTH_UNIT)
+    length = base.length if length_unit is None else length_unit
+    return PlanningUnits.agile(base.agility if agility is None else agility, length)
+
+
 def run(args: argparse.Namespace) -> int:
     import torch
 
@@ -80,6 +112,7 @@ def run(args: argparse.Namespace) -> int:
     check_dir(args.out, stems=[args.stem], force=args.force)
     if not args.perturb >= 0:
         raise ValueError(f"--perturb must be >= 0, got {args.perturb}")
+    units = library_units(args.agility, args.length_unit, args.regime)
     torch.set_num_threads(1)
     gen = load_generator(args.checkpoint).eval()
     prob, goal, families, phases = sample_library(args.n, args.seed, args.perturb)
@@ -93,34 +126,52 @@ def run(args: argparse.Namespace) -> int:
     forward_ms = 1e3 * (time.perf_counter() - t0)
     err = pose_error(paths[..., -1, :, :], goal.expand(F, P, n, 4, 4), prob["W"])  # (F, P, n)
     best = err.argmin(-1)
+    T = poly.T
+    if units is not None:  # the same library at the agility setting, in SI (m, s)
+        paths, goal, T = units.pose_from_planning(paths), units.pose_from_planning(goal), units.time_from_planning(T)
     rows, cells = [], []
     for i, fam in enumerate(families):
         for j, ph in enumerate(phases):
             k = int(best[i, j])
             e = err[i, j]
-            rows.append([fam, ph, n, float(e[k]), float(e.median()), float(poly.T[i, j, k])])
+            rows.append([fam, ph, n, float(e[k]), float(e.median()), float(T[i, j, k])])
             cells.append({"family": fam, "phase": ph, "selected": k, "selected_error": float(e[k]),
-                          "median_error": float(e.median()), "selected_T": float(poly.T[i, j, k])})
+                          "median_error": float(e.median()), "selected_T": float(T[i, j, k])})
     table = markdown_table(["family", "phase", "candidates", "selected pose error", "median pose error",
-                            "selected T [s]"], rows)
+                            "selected T [s]" if units is not None else "selected T [planning time]"], rows)
+    setting = "planning units (unit length, unit time)"
+    envelope = None
+    if units is not None:
+        envelope = units.envelope(gen.cfg.limits)
+        setting = (f"SI at agility {units.agility:g} on the {units.length:g} m length unit: up to "
+                   f"{envelope['speed']:.3g} m/s, {envelope['acceleration']:.3g} m/s^2, {envelope['body_rate']:.3g} rad/s, "
+                   f"{envelope['angular_acceleration']:.3g} rad/s^2, segments up to {envelope['segment']:.3g} m and "
+                   f"{envelope['T_max']:.3g} s")
+    print(f"library in {setting}")
     print(table)
     print(f"\n{F * P * n} primitives in one forward pass + integration: {forward_ms:.1f} ms")
     args.out.mkdir(parents=True, exist_ok=True)
-    png = plot_grid(paths.numpy(), best.numpy(), goal.numpy(), families, phases, args.out / f"{args.stem}.png")
+    png = plot_grid(paths.numpy(), best.numpy(), goal.numpy(), families, phases, args.out / f"{args.stem}.png",
+                    frame=0.4 * (1.0 if units is None else units.length))
     rrd = None if args.no_rrd else write_rrd(paths.numpy(), best.numpy(), goal.numpy(), families, phases,
                                              args.out / f"{args.stem}.rrd")
     wrote(png, rrd)
     payload = {"checkpoint": args.checkpoint, "n": n, "seed": args.seed, "perturb": args.perturb,
+               "units": None if units is None else {"agility": units.agility, "length_unit": units.length,
+                                                    "time_unit": units.time, "envelope": envelope},
                "forward_ms": forward_ms, "cells": cells, "png": str(png), "rrd": str(rrd) if rrd else None}
     md = (f"# Motion-primitive library\n\n`se3gym primitives --n {n} --seed {args.seed}` — {F * P * n} primitives "
-          f"in one forward pass ({forward_ms:.1f} ms); per cell the candidate closest to the nominal goal.\n\n"
+          f"in one forward pass ({forward_ms:.1f} ms); per cell the candidate closest to the nominal goal. "
+          f"Positions and durations in {setting}.\n\n"
           f"{table}\n\n![primitives]({png.name})\n")
     write_results(args.out, args.stem, payload, md)
     return 0
 
 
-def plot_grid(paths: np.ndarray, best: np.ndarray, goal: np.ndarray, families, phases, path: Path) -> Path:
-    """PNG grid: rows families, columns phases; candidates thin, the selected one bold."""
+def plot_grid(paths: np.ndarray, best: np.ndarray, goal: np.ndarray, families, phases, path: Path,
+              frame: float = 0.4) -> Path:
+    """PNG grid: rows families, columns phases; candidates thin, the selected one bold, its body x
+    axis drawn ``frame`` long (in the paths' length unit)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -136,7 +187,7 @@ def plot_grid(paths: np.ndarray, best: np.ndarray, goal: np.ndarray, families, p
             sel = paths[i, j, best[i, j]]
             ax.plot(*sel[:, :3, 3].T, color="tab:blue", lw=1.8)
             for q in range(0, sel.shape[0], 16):  # body x axes along the selected primitive
-                ax.quiver(*sel[q, :3, 3], *(0.4 * sel[q, :3, 0]), color="tab:red", lw=0.8)
+                ax.quiver(*sel[q, :3, 3], *(frame * sel[q, :3, 0]), color="tab:red", lw=0.8)
             ax.scatter(*goal[:3, 3], color="k", s=12)
             ax.set_title(f"{families[i]} · {phases[j]}", fontsize=9)
             ax.tick_params(labelsize=6)

@@ -44,3 +44,34 @@ def test_primitives_runner_writes_grid_rrd_and_json(tmp_path, ckpt, capsys):
 
     entities = {c.entity_path for c in RrdReader(str(tmp_path / "primitives.rrd")).stream().to_chunks()}
     assert sum(e.startswith("/primitives/") for e in entities) == 30
+
+
+def test_primitives_at_an_agility_setting_are_the_same_library_in_si(tmp_path, ckpt, capsys):
+    """--agility/--length-unit/--regime report the planning-unit library in SI: durations / agility,
+    the same selection (the problems are the same), the envelope of the generator's limits there."""
+    p = argparse.ArgumentParser()
+    primitives_cli.build_parser(p)
+    base = ["--checkpoint", str(ckpt), "--n", "3", "--no-rrd"]
+    assert primitives_cli.run(p.parse_args(base + ["--out", str(tmp_path / "pu")])) == 0
+    assert primitives_cli.run(p.parse_args(base + ["--out", str(tmp_path / "si"), "--agility", "4",
+                                                   "--length-unit", "0.5"])) == 0
+    assert "library in SI at agility 4 on the 0.5 m length unit" in capsys.readouterr().out
+    pu, si = (json.loads((tmp_path / d / "primitives.json").read_text()) for d in ("pu", "si"))
+    assert pu["units"] is None and si["units"]["agility"] == 4.0 and si["units"]["length_unit"] == 0.5
+    env = si["units"]["envelope"]
+    from se3gym.envs.units import PlanningUnits
+
+    gentle = PlanningUnits(length=0.5).envelope(Generator.load(ckpt).cfg.limits)
+    assert env["speed"] == pytest.approx(4 * gentle["speed"]) and env["body_rate"] == pytest.approx(4 * gentle["body_rate"])
+    assert env["acceleration"] == pytest.approx(16 * gentle["acceleration"])
+    for a, b in zip(pu["cells"], si["cells"]):
+        assert a["selected"] == b["selected"] and b["selected_T"] == pytest.approx(a["selected_T"] / 4)
+    assert "Positions and durations in SI at agility 4" in (tmp_path / "si" / "primitives.md").read_text()
+    # a regime's pair; --agility overrides its agility; a length unit alone is refused
+    assert primitives_cli.library_units(None, None, "sprint").length == 0.5
+    assert primitives_cli.library_units(2.0, None, "sprint").agility == 2.0
+    assert primitives_cli.library_units(None, None, None) is None
+    with pytest.raises(ValueError, match="--length-unit needs --agility"):
+        primitives_cli.library_units(None, 0.5, None)
+    with pytest.raises(ValueError, match="agility must be"):
+        primitives_cli.library_units(-1.0, None, None)

@@ -75,6 +75,22 @@ def test_regimes_pose_their_flights():
         regime("fast")
 
 
+def test_twist_limit_errors_name_both_values_in_si_at_the_agility():
+    """A given waypoint twist beyond the generator's limit at the setting: the error gives both in SI
+    (the bound by the units' own conversion: 0.5 m/s x length unit / time unit)."""
+    lim = Limits()
+    u = PlanningUnits.agile(4.2, 0.5)
+    b_lin, b_ang = lim.bounds(0)[1] * 0.5 * 4.2, lim.bounds(0)[0] * 4.2  # 4.2 m/s and 12.6 rad/s
+    ok = Course.from_dict({"waypoints": [{"position": [1.0, 0.0, 1.0], "twist": [0, 0, 0, 0.95 * b_lin, 0, 0]}]})
+    check_twist_limits(ok, lim, u)
+    fast = Course.from_dict({"waypoints": [{"position": [1.0, 0.0, 1.0], "twist": [0, 0, 0, 5.0, 0, 0]}]})
+    with pytest.raises(ValueError, match=rf"linear part of its twist has norm 5 m/s, beyond the generator's limit {b_lin:.4g} m/s"):
+        check_twist_limits(fast, lim, u)
+    spin = Course.from_dict({"waypoints": [{"position": [1.0, 0.0, 1.0], "twist": [0, 0, 13.0, 0, 0, 0]}]})
+    with pytest.raises(ValueError, match=rf"angular part of its twist has norm 13 rad/s, beyond the generator's limit {b_ang:.4g} rad/s"):
+        check_twist_limits(spin, lim, u)
+
+
 @pytest.fixture(scope="module")
 def sprint_plan():
     from se3gym.generator import Generator
