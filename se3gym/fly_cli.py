@@ -315,6 +315,18 @@ def plot_flight(log, goals: np.ndarray, path: Path, plan_poses=None, attitude_de
     triads) of the plan (thin) and of the flight (thick) at ``n_frames`` instants; then the
     position error and the planned-vs-flown attitude error over time (``attitude_deg``, per
     sample; computed from ``plan_poses`` when not given)."""
+    import matplotlib.pyplot as plt
+
+    fig = flight_figure(log, goals, plan_poses, attitude_deg, n_frames)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def flight_figure(log, goals: np.ndarray, plan_poses=None, attitude_deg=None, n_frames: int = 10):
+    """The matplotlib figure of :func:`plot_flight` (the caller closes it)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -360,8 +372,4 @@ def plot_flight(log, goals: np.ndarray, path: Path, plan_poses=None, attitude_de
         ax3.set_title(f"attitude error mean {att.mean():.2f} deg, max {att.max():.2f} deg")
         ax3.grid(alpha=0.3)
     fig.subplots_adjust(left=0.02, right=0.98, bottom=0.12, top=0.9)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return fig

@@ -152,3 +152,37 @@ def test_waypoints_reached_counts_in_order():
     assert waypoints_reached(path, goals) == 2
     skip_first = np.array([[2, 0, 0], [3, 0, 0], [1, 0, 0]], dtype=float)
     assert waypoints_reached(skip_first, goals) == 1  # 2 and 3 before 1 do not count
+
+
+def test_the_flight_picture_draws_planned_and_flown_body_frames():
+    """The README picture's triads: at every one of n_frames instants three thin plan axes and three
+    thick flown axes, each along its own rotation's columns (a plan yawed 90 deg from the flight
+    shows its x axis along the flown y axis)."""
+    import matplotlib.pyplot as plt
+
+    import quad_sim
+    from quad_sim.reference import figure_eight
+    from se3gym.fly_cli import flight_figure
+
+    log = quad_sim.fly(figure_eight(period=4.0, T=2.0), quad_sim.Quadrotor.crazyflie())
+    Rz = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    g = np.tile(np.eye(4), (len(log), 1, 1))
+    g[:, :3, :3] = log.rotation @ Rz
+    g[:, :3, 3] = log.position
+    fig = flight_figure(log, g[-1:], plan_poses=(log.t, g), n_frames=4)
+    try:
+        ax = fig.axes[0]
+        axes = [ln for ln in ax.get_lines() if len(ln.get_xdata()) == 2]
+        thin = [ln for ln in axes if ln.get_linewidth() < 1.0]
+        thick = [ln for ln in axes if ln.get_linewidth() > 1.0]
+        assert len(thin) == len(thick) == 3 * 4
+        def direction(ln):
+            x, y, z = (np.asarray(v, dtype=float) for v in ln.get_data_3d())
+            d = np.array([x[1] - x[0], y[1] - y[0], z[1] - z[0]])
+            return d / np.linalg.norm(d)
+        k = int(np.searchsorted(log.t, log.t[0]))
+        np.testing.assert_allclose(direction(thick[0]), log.rotation[k][:, 0], atol=1e-9)  # flown x
+        np.testing.assert_allclose(direction(thin[0]), log.rotation[k][:, 1], atol=1e-9)  # plan x = flown y
+        assert "body frames" in ax.get_title() and len(fig.axes) == 3
+    finally:
+        plt.close(fig)
