@@ -174,7 +174,7 @@ def evaluate_checkpoints(paths: dict[str, str | Path], n_problems: int = 256, wa
                                 "results": speed_sweep(models, sweep, sweep_courses, physics=physics, log=log,
                                                        regime=regime, aligned=("stage2",) if aligned else (),
                                                        waypoint_attitude=waypoint_attitude)}
-            if agile_courses:  # (the same physics)
+            if agile_courses:  # stage 2's flights against the pretrained sweep, both under `physics`
                 payload["agile"]["targets"].update(same_speed_targets(payload["agile"]["results"],
                                                                       payload["sweep"]["results"]))
     if out_dir is not None:

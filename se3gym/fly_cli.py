@@ -315,9 +315,9 @@ def plot_flight(log, goals: np.ndarray, path: Path, plan_poses=None, attitude_de
     triads) of the plan (thin) and of the flight (thick) at ``n_frames`` instants; then the
     position error and the planned-vs-flown attitude error over time (``attitude_deg``, per
     sample; computed from ``plan_poses`` when not given)."""
-    import matplotlib.pyplot as plt
-
     fig = flight_figure(log, goals, plan_poses, attitude_deg, n_frames)
+    import matplotlib.pyplot as plt  # (after flight_figure has chosen the backend)
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

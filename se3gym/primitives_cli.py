@@ -90,13 +90,13 @@ def library_units(agility: float | None, length_unit: float | None, regime_name:
     """The :class:`se3gym.envs.units.PlanningUnits` the library is reported in, or None (planning
     units): ``regime_name``'s pair, ``agility`` and ``length_unit`` overriding it (length default
     0.25 m); a length unit alone is refused (it needs an agility)."""
-    from se3gym.envs.units import QUAD_LENGTH_UNIT, PlanningUnits, regime
+    from se3gym.envs.units import PlanningUnits, regime
 
     if regime_name is None and agility is None:
         if length_unit is not None:
             raise ValueError("--length-unit needs --agility (or --regime): the SI report is at an agility setting")
         return None
-    base = regime(regime_name).units() if regime_name is not None else PlanningUnits(length=QUAD_LENGTH_UNIT)
+    base = regime(regime_name).units() if regime_name is not None else PlanningUnits()  # (0.25 m, agility 1)
     length = base.length if length_unit is None else length_unit
     return PlanningUnits.agile(base.agility if agility is None else agility, length)
 

@@ -356,17 +356,14 @@ def check_twist_limits(course: Course, limits, units) -> None:
     for name, arr, order, unit in (("twist", course.twists, 0, ("rad/s", "m/s")),
                                    ("twist_dot", course.twist_dots, 1, ("rad/s^2", "m/s^2"))):
         b_ang, b_lin = limits.bounds(order)
-        # the bounds in SI, by the units' own conversion (a diagonal scaling: norms scale with it)
+        # the bounds in SI, by the units' own conversion (a scaling per part: norms scale with it)
         b_si = units.twist_from_planning(torch.tensor([b_ang, 0.0, 0.0, b_lin, 0.0, 0.0], dtype=torch.float64),
                                          order=order).numpy()
         for k in range(course.K):
             if not np.all(np.isfinite(arr[k])):
                 continue
-            xi = units.twist_to_planning(torch.as_tensor(arr[k], dtype=torch.float64), order=order).numpy()
-            for part, sl, b, b_s, u in (("angular", slice(0, 3), b_ang, b_si[0], unit[0]),
-                                        ("linear", slice(3, 6), b_lin, b_si[3], unit[1])):
-                n = float(np.linalg.norm(xi[sl]))
+            for part, sl, b, u in (("angular", slice(0, 3), b_si[0], unit[0]), ("linear", slice(3, 6), b_si[3], unit[1])):
+                n = float(np.linalg.norm(arr[k][sl]))
                 if n > b * (1.0 + 1e-9):
-                    raise ValueError(f"waypoint {k + 1}: the {part} part of its {name} has norm "
-                                     f"{float(np.linalg.norm(arr[k][sl])):.4g} {u}, beyond the generator's limit "
-                                     f"{b_s:.4g} {u}")
+                    raise ValueError(f"waypoint {k + 1}: the {part} part of its {name} has norm {n:.4g} {u}, "
+                                     f"beyond the generator's limit {b:.4g} {u}")
