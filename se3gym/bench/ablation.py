@@ -65,6 +65,9 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="continue interrupted variant runs")
     parser.add_argument("--n-steps", type=int, default=64, help="Magnus-4 steps of the evaluated terminal pose")
     parser.add_argument("--n-points", type=int, default=100, help="collocation points of EL residual and violation")
+    parser.add_argument("--variants-from", type=Path, default=None,
+                        help="take the variant rows from this earlier ablation.json (same settings; nothing is "
+                             "trained) and evaluate only --checkpoint: a new reference model against stored variants")
 
 
 def variant_config(base, name: str, *, steps: int, out_dir: Path, batch: int | None = None, threads: int | None = None):
@@ -127,6 +130,29 @@ def _table(names, labels, records) -> str:
     return markdown_table(HEADER, rows)
 
 
+#: Settings an earlier ablation's variant rows must share with this run to be reused.
+_REUSE_SETTINGS = ("n", "seed", "config", "steps", "batch", "n_steps", "n_points")
+
+
+def _stored_variants(args: argparse.Namespace, variants: list[str]) -> dict:
+    """The ``--variants-from`` file's payload, checked: same settings, every requested variant present."""
+    import json
+
+    try:
+        stored = json.loads(Path(args.variants_from).read_text())
+        saved = stored["settings"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"--variants-from {args.variants_from}: not an ablation result file ({e})") from None
+    differ = [f"{k} {saved.get(k)!r} (here {getattr(args, k)!r})" for k in _REUSE_SETTINGS
+              if str(saved.get(k)) != str(getattr(args, k))]
+    if differ:
+        raise ValueError(f"--variants-from {args.variants_from} was made with other settings: " + ", ".join(differ))
+    missing = [v for v in variants if v not in stored.get("samples", {}) or v not in stored.get("training", {})]
+    if missing:
+        raise ValueError(f"--variants-from {args.variants_from} has no rows for variants {missing}")
+    return stored
+
+
 def run(args: argparse.Namespace) -> int:
     import torch
 
@@ -145,7 +171,11 @@ def run(args: argparse.Namespace) -> int:
     families = list(FAMILIES)
     labels = {v: VARIANTS[v][0] for v in variants}
     records, training = {}, {}
+    stored = _stored_variants(args, variants) if args.variants_from is not None else None
     for v in variants:
+        if stored is not None:
+            records[v], training[v] = stored["samples"][v], stored["training"][v]
+            continue
         run_cfg = variant_config(base, v, steps=args.steps, out_dir=Path(args.runs_dir) / v, batch=args.batch,
                                  threads=args.threads)
         t0 = time.perf_counter()
@@ -170,6 +200,9 @@ def run(args: argparse.Namespace) -> int:
           f"Each variant: `{args.config}` with one change, trained "
           f"{args.steps} steps (batch {args.batch or base.train.batch}, seed {base.train.seed}); evaluated "
           f"without refinement on {args.n} problems per metric family (seed {args.seed}). Mean (std) per problem.\n"]
+    if stored is not None:
+        md.append(f"Variant rows as stored in `{args.variants_from}` (trained by `{stored['command']}`); the "
+                  "reference row evaluated by this command.\n")
     if any(v in records for v in LOSS_TABLE):
         md += ["## Loss components\n", _table(list(LOSS_TABLE) + extra, labels, records)]
     if any(v in records for v in MODEL_TABLE):

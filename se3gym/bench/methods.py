@@ -81,6 +81,9 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=1, help="processes for the solver rows (one problem set each)")
     parser.add_argument("--merge", action="store_true",
                         help="keep the rows of OUT/methods.json this run does not compute (same problems and checkpoint)")
+    parser.add_argument("--previous", type=Path, default=None,
+                        help="a methods.json of another checkpoint on the same problems: its per-problem objective "
+                             "rows are shown beside this run's (e.g. the previous export's)")
 
 
 def command_line(runner: str, args: argparse.Namespace) -> str:
@@ -382,9 +385,29 @@ def duration_table(records: dict, families: list[str]) -> tuple[str, dict]:
     return markdown_table(head, rows), out
 
 
-def ratio_table(records: dict, families: list[str]) -> tuple[str, dict]:
+def previous_ratios(path: Path, args: argparse.Namespace, families: list[str], sha256: str) -> dict:
+    """``--previous``: the per-problem objective figures of an earlier ``methods.json`` made on the same
+    problems (``n``, ``seed``, every family) with another checkpoint; errors name what differs."""
+    import json
+
+    try:
+        prev = json.loads(Path(path).read_text())
+        saved, ratios, ck = prev["settings"], prev["objective_ratio"], prev["checkpoint"]["sha256"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"--previous {path}: not a methods result with per-problem objective rows ({e})") from None
+    differ = [f"{k} {saved.get(k)!r} (here {getattr(args, k)!r})" for k in ("n", "seed") if saved.get(k) != getattr(args, k)]
+    differ += [f"family {f} missing" for f in families if f not in ratios]
+    if differ:
+        raise ValueError(f"--previous {path} is not on this run's problems: " + ", ".join(differ))
+    if ck == sha256:
+        raise ValueError(f"--previous {path} was made with this run's own checkpoint ({sha256[:8]})")
+    return {"path": str(path), "checkpoint": ck, "objective_ratio": ratios}
+
+
+def ratio_table(records: dict, families: list[str], previous: dict | None = None) -> tuple[str, dict]:
     """Per-problem ``(J_3 + alpha_t T) / optimum`` (the free-T optimizer's) of the generator rows
-    :data:`RATIO_ROWS`: median, 90th percentile, worst, problems above 2x and within 1.2x, per family."""
+    :data:`RATIO_ROWS`: median, 90th percentile, worst, problems above 2x and within 1.2x, per family;
+    with ``previous`` (:func:`previous_ratios`) the same figures of that checkpoint after each family's."""
     rows, out = [], {}
     methods = [m for m in RATIO_ROWS if all(m in records[f] for f in families)]
     for fam in families + ["all"]:
@@ -401,6 +424,10 @@ def ratio_table(records: dict, families: list[str]) -> tuple[str, dict]:
             out[fam][m] = st
             rows.append([fam, METHODS[m], _fmt(st["median"]), _fmt(st["p90"]), _fmt(st["worst"]),
                          f"{st['above_2x']}/{st['n']}", f"{100 * st['within_1_2x']:.0f} %"])
+        for m, st in (previous or {}).get("objective_ratio", {}).get(fam, {}).items():
+            rows.append([fam, f"{METHODS.get(m, m)}, previous checkpoint `{previous['checkpoint'][:8]}`",
+                         _fmt(st["median"]), _fmt(st["p90"]), _fmt(st["worst"]), f"{st['above_2x']}/{st['n']}",
+                         f"{100 * st['within_1_2x']:.0f} %"])
     head = ["Family", "Method", "median", "90th percentile", "worst", "above 2x", "within 1.2x"]
     return markdown_table(head, rows), out
 
@@ -480,6 +507,7 @@ def run(args: argparse.Namespace) -> int:
               f"({time.perf_counter() - t_start:.0f} s so far)", flush=True)
 
     ckpt = checkpoint_info(args.checkpoint)
+    previous = None if args.previous is None else previous_ratios(args.previous, args, families, ckpt["sha256"])
     cache = _Cache(Path(args.out) / "methods.partial.json", args, ckpt["sha256"])
     T_ours = {}
     for fam in families:  # the generator rows first: the fixed-T baselines get exactly "Ours"' T
@@ -537,9 +565,14 @@ def run(args: argparse.Namespace) -> int:
     if "ours" in methods and "opt-free" in methods:
         dmd, result["duration"] = duration_table(records, families)
         md += ["\n## Generator duration against the optimal one\n", dmd]
-        rmd, result["objective_ratio"] = ratio_table(records, families)
+        rmd, result["objective_ratio"] = ratio_table(records, families, previous)
+        note = "" if previous is None else (
+            f" Rows marked \"previous checkpoint\" are `{previous['checkpoint'][:8]}`'s on the same problems, "
+            f"from `{previous['path']}`.")
         md += ["\n## Per-problem objective against the optimum\n",
-               f"`(J_3 + {ALPHA_T:g} T) / optimum` per problem, the optimum the free-T reference optimizer's.\n", rmd]
+               f"`(J_3 + {ALPHA_T:g} T) / optimum` per problem, the optimum the free-T reference optimizer's.{note}\n", rmd]
+        if previous is not None:
+            result["previous"] = previous
     md.append("\nSuccess: Ours — finite plan with T <= T_max; Ours + refinement — pose error <= the refinement "
               "tolerance; Ours + energy refinement — the same after the energy polish at the generator's T; solvers — their own convergence report. Energy J_3, E.L. = RMS |E_3|_W, Vel/Acc = "
               "dimensionless boundary-data error, Pose = |log(gT^-1 g_hat_T)|_W^2, Dyn. viol. = c_dyn.")

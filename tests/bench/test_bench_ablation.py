@@ -71,3 +71,38 @@ def test_ablation_runner_trains_and_tabulates(tmp_path):
     assert loss_t[0] == ablation.HEADER and "Energy (median)" in ablation.HEADER
     assert [r[0] for r in loss_t[1:]] == ["Ours (FiLM)", "w/o c_dyn"]
     assert [r[0] for r in model_t[1:]] == ["Ours (FiLM)", "Ours (low-rank)", "Soft (FiLM)"]
+
+
+def test_a_new_reference_against_stored_variants(tmp_path):
+    """--variants-from reuses an earlier run's variant rows (nothing trained) and evaluates only the
+    reference checkpoint; other settings than the stored run's are named."""
+    out, runs = tmp_path / "out", tmp_path / "runs"
+    common = ["--config", str(TINY), "--steps", "2", "--batch", "16", "--n", "2", "--threads", "1",
+              "--variants", "full"]
+    assert main(["bench", "ablation", *common, "--runs-dir", str(runs), "--out", str(out)]) == 0
+    first = json.loads((out / "ablation.json").read_text())
+    out2, runs2 = tmp_path / "out2", tmp_path / "runs2"
+    assert main(["bench", "ablation", *common, "--runs-dir", str(runs2), "--out", str(out2),
+                 "--variants-from", str(out / "ablation.json"), "--checkpoint", "assets/generator.pt"]) == 0
+    second = json.loads((out2 / "ablation.json").read_text())
+    assert not runs2.exists()  # nothing was trained
+    for v in ("full",):
+        assert second["samples"][v] == first["samples"][v] and second["training"][v] == first["training"][v]
+    assert len(second["samples"]["checkpoint"]["pose"]) == 2 * 5
+    assert "Variant rows as stored in" in (out2 / "ablation.md").read_text()
+    bad = ["bench", "ablation", *common[:-2], "--variants", "full,no-dyn", "--out", str(tmp_path / "o3"),
+           "--variants-from", str(out / "ablation.json")]
+    with pytest.raises(ValueError, match=r"no rows for variants \['no-dyn'\]"):
+        ablation.run(_args(bad))
+    other = ["bench", "ablation", *[("3" if a == "2" and i == 3 else a) for i, a in enumerate(common)],
+             "--out", str(tmp_path / "o4"), "--variants-from", str(out / "ablation.json")]
+    with pytest.raises(ValueError, match=r"other settings: steps 2 \(here 3\)"):
+        ablation.run(_args(other))
+
+
+def _args(argv):
+    import argparse
+
+    p = argparse.ArgumentParser()
+    ablation.build_parser(p)
+    return p.parse_args(argv[2:])

@@ -219,3 +219,29 @@ def test_an_interrupted_run_resumes_from_its_partial_records(result, tmp_path):
     cache.put("WC", "opt", fake)
     assert methods._Cache(out / "methods.partial.json", p.parse_args(cmd[2:] + ["--pinn-steps", "7"])).get("WC", "opt") is None
     assert other.get("WC", "opt") is None
+
+
+def test_previous_checkpoint_rows_beside_this_runs(result, tmp_path):
+    """--previous shows another checkpoint's per-problem objective rows (from its methods.json, on
+    the same problems) after each family's own, and refuses other problems or the same checkpoint."""
+    out_dir, res, _ = result
+    other = tiny_checkpoint(tmp_path, seed=1)
+    out = tmp_path / "out"
+    base = ["bench", "methods", "--checkpoint", str(other), "--families", ",".join(FAMS), "--methods", "ours,opt-free",
+            "--max-iter", "2", "--opt-max-iter", "2", "--threads", "1", "--traj-per-cell", "1", "--out", str(out),
+            "--previous", str(out_dir / "methods.json")]
+    assert main(base + ["--n", str(N)]) == 0
+    new = json.loads((out / "methods.json").read_text())
+    prev_sha = res["checkpoint"]["sha256"]
+    assert new["previous"]["checkpoint"] == prev_sha != new["checkpoint"]["sha256"]
+    ratios = tables((out / "methods.md").read_text())[-1]
+    label = {m: f"{methods.METHODS[m]}, previous checkpoint `{prev_sha[:8]}`" for m in ("ours", "fast")}
+    want = [[f, methods.METHODS["ours"]] for f in FAMS + ["all"]]
+    want = sum(([w, [w[0], label["ours"]], [w[0], label["fast"]]] for w in want), [])
+    assert [r[:2] for r in ratios[1:]] == want
+    for row in ratios[1:]:
+        if row[1] == label["ours"]:
+            assert float(row[2]) == pytest.approx(res["objective_ratio"][row[0]]["ours"]["median"], rel=1e-3)
+    assert main(base + ["--n", str(N + 1)]) == 2  # other problems
+    same = [a if a != str(other) else res["settings"]["checkpoint"] for a in base]
+    assert main(same + ["--n", str(N)]) == 2  # its own checkpoint

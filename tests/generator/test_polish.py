@@ -267,30 +267,35 @@ def test_the_limit_penalty_is_the_violation_and_its_jacobian_is_exact():
 
 def test_refined_plans_respect_the_dynamic_limits():
     """refine="optimal" and "energy" keep the generator's dynamic limits (the penalty of the polish):
-    on WCB benchmark problems where the unconstrained polish exceeds them, the refined plans stay
-    within them to ~1e-3 in c_dyn (the reference optimizer's own grid, 100 points)."""
+    on WCB benchmark problems the refined plans stay within them to ~1e-3 in c_dyn (the reference
+    optimizer's own grid, 100 points), and on those where the unconstrained polish exceeds them most
+    the penalty takes most of the excess away."""
     from se3gym.bench.methods import benchmark_problems
     from se3gym.generator import Generator
 
     gen = Generator.pretrained()
-    ps = benchmark_problems("WCB", 30, 0)[:10]
-    bd, W = ps.boundary(), ps.W
+    ps = benchmark_problems("WCB", 30, 0)
     tau = torch.arange(1, 101, dtype=F64) / 100
     lim = gen.cfg.limits
-    means = {}
-    for mode in ("optimal", "energy"):
-        free, info = gen.plan(bd, W, refine=mode, warn=False, return_info=True)
-        assert bool(info.converged.all())
-        viol = lim.violation([free.twist(tau=tau, order=i) for i in range(2)])
-        means[mode] = float(viol.mean())
-        assert float(viol.mean()) <= 1e-3, (mode, viol)
-        with torch.no_grad():
-            a0, M, c, T, g = _setup64(gen, gen.raw(bd, W), bd)
-        raw = TwistPolynomial.from_normalized(a0 + c @ M, T)
-        raw_viol = lim.violation([raw.twist(tau=tau, order=i) for i in range(2)])
-        assert float(viol.mean()) <= float(raw_viol.mean()) + 1e-3
-    # without the penalty the same polish leaves them: the test would notice its loss
-    pol = polish_energy(a0, M, c, T, g, W, 3, 64, iterations=60, rtol=1e-4)
-    loose = TwistPolynomial.from_normalized(a0 + pol.c @ M, T)
-    loose_mean = float(lim.violation([loose.twist(tau=tau, order=i) for i in range(2)]).mean())
-    assert loose_mean > 1e-3 and loose_mean > 4 * means["energy"], (loose_mean, means)
+
+    def c_dyn(poly):
+        return lim.violation([poly.twist(tau=tau, order=i) for i in range(2)])
+
+    with torch.no_grad():
+        a0, M, c, T, g = _setup64(gen, gen.raw(ps.boundary(), ps.W), ps.boundary())
+    raw = c_dyn(TwistPolynomial.from_normalized(a0 + c @ M, T))
+    # without the penalty the same polish leaves the limits
+    pol = polish_energy(a0, M, c, T, g, ps.W, 3, 64, iterations=60, rtol=1e-4)
+    loose = c_dyn(TwistPolynomial.from_normalized(a0 + pol.c @ M, T))
+    hard = torch.argsort(loose, descending=True)[:10]
+    assert float(loose[hard].mean()) > 1e-3, loose
+    for name, idx, bound in (("first ten", torch.arange(10), 1e-3), ("ten hardest", hard, None)):
+        sub = ps[idx]
+        for mode in ("optimal", "energy"):
+            free, info = gen.plan(sub.boundary(), sub.W, refine=mode, warn=False, return_info=True)
+            assert bool(info.converged.all())
+            viol = float(c_dyn(free).mean())
+            if bound is not None:  # within the limits, and no worse than the network's own plans
+                assert viol <= bound and viol <= float(raw[idx].mean()) + 1e-3, (name, mode, viol)
+            else:  # the penalty is what keeps them: the test would notice its loss
+                assert viol < float(loose[idx].mean()) / 4, (name, mode, viol, float(loose[idx].mean()))
