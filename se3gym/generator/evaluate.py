@@ -119,6 +119,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True, help="JSON file to write")
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
+    from pathlib import Path
+
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)  # before the work: a missing folder lost the results
     torch.set_num_threads(args.threads)
     gen = Generator.pretrained() if args.checkpoint is None else Generator.load(args.checkpoint)
     ps = load_dataset(args.data, "test")

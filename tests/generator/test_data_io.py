@@ -115,3 +115,20 @@ def test_cli(reference, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["data", "--out", str(out), "--n", "3", "--families", "WX"])
     assert exc.value.code == 2 and "WX" in capsys.readouterr().err
+
+
+def test_held_out_evaluation_writes_into_a_new_folder(tmp_path):
+    """`python -m se3gym.generator.evaluate` on a stored test split: the card's figures as JSON, its
+    output folder made first (a missing folder once lost a whole evaluation at the end)."""
+    import json
+
+    from se3gym.generator import evaluate
+
+    data = tmp_path / "data"
+    assert main(["data", "--out", str(data), "--n", "10", "--seed", "3", "--workers", "1", "--no-progress"]) == 0
+    out = tmp_path / "new" / "folder" / "test.json"
+    assert evaluate.main(["--data", str(data), "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    s = res["summary"]
+    assert res["data"]["seed"] == 3 and s["all"]["n"] == res["n"] == sum(f["n"] for f in s["family"].values()) > 0
+    assert s["all"]["pose_refined_max"] < 1e-6 <= s["all"]["pose_raw_max"] and s["all"]["finite"] == 1.0
