@@ -14,7 +14,9 @@ def _fly(capsys, *extra):
 
 
 def test_agile_flight_reaches_its_waypoints_faster(capsys):
-    slow, fast = _fly(capsys, "--agility", "1"), _fly(capsys, "--agility", "2.5")
+    # one model at both settings (the regime's own choice switches models at agility 2), so the
+    # planning-unit plans are the same and only the time unit changes
+    slow, fast = (_fly(capsys, "--checkpoint", "agile", "--agility", a) for a in ("1", "2.5"))
     assert slow["waypoints_reached"] == fast["waypoints_reached"] == 3 and not fast["crashed"]
     assert fast["total_time"] == pytest.approx(slow["total_time"] / 2.5, rel=0.05)  # durations / agility
     assert fast["mean_speed"] == pytest.approx(2.5 * slow["mean_speed"], rel=0.1)  # speeds x agility
