@@ -42,7 +42,7 @@ from se3gym.bench.common import RESULTS_DIR, machine_info, markdown_table, write
 
 METHODS = {"ours": "Ours", "refine": "Ours + refinement", "polish": "Ours + energy refinement",
            "polish-free": "Ours + energy refinement (free T)",
-           "fast": "Ours + fast refinement (free T, 10 steps)",
+           "fast": "Ours + fast refinement (free T, 12 steps)",
            "opt": "Reference optimizer",
            "opt-free": "Reference optimizer (free T)", "bvp": "BVP-Opt", "pinn": "BVP-NN"}
 SOLVER_FUNCS = {"opt": "optimize", "opt-free": "optimize", "bvp": "bvp_opt", "pinn": "bvp_nn"}
@@ -401,7 +401,7 @@ def previous_ratios(path: Path, args: argparse.Namespace, families: list[str], s
         raise ValueError(f"--previous {path} is not on this run's problems: " + ", ".join(differ))
     if ck == sha256:
         raise ValueError(f"--previous {path} was made with this run's own checkpoint ({sha256[:8]})")
-    return {"path": str(path), "checkpoint": ck, "objective_ratio": ratios}
+    return {"path": str(path), "checkpoint": ck, "objective_ratio": ratios, "labels": prev.get("methods", {})}
 
 
 def ratio_table(records: dict, families: list[str], previous: dict | None = None) -> tuple[str, dict]:
@@ -425,7 +425,8 @@ def ratio_table(records: dict, families: list[str], previous: dict | None = None
             rows.append([fam, METHODS[m], _fmt(st["median"]), _fmt(st["p90"]), _fmt(st["worst"]),
                          f"{st['above_2x']}/{st['n']}", f"{100 * st['within_1_2x']:.0f} %"])
         for m, st in (previous or {}).get("objective_ratio", {}).get(fam, {}).items():
-            rows.append([fam, f"{METHODS.get(m, m)}, previous checkpoint `{previous['checkpoint'][:8]}`",
+            label = previous.get("labels", {}).get(m, METHODS.get(m, m))  # its own label (e.g. another budget)
+            rows.append([fam, f"{label}, previous checkpoint `{previous['checkpoint'][:8]}`",
                          _fmt(st["median"]), _fmt(st["p90"]), _fmt(st["worst"]), f"{st['above_2x']}/{st['n']}",
                          f"{100 * st['within_1_2x']:.0f} %"])
     head = ["Family", "Method", "median", "90th percentile", "worst", "above 2x", "within 1.2x"]

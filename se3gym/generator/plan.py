@@ -48,7 +48,7 @@ from se3gym.trajectory import T_EPS, Boundary, TwistPolynomial, _kernels, pose_e
 from se3gym.trajectory.completion import _duration
 
 POLISH_ITERATIONS = 60  # most constrained Gauss-Newton steps of refine="energy" | "optimal"
-FAST_POLISH_ITERATIONS = 10  # the same for refine="fast" (the "optimal" polish on a fixed budget)
+FAST_POLISH_ITERATIONS = 12  # the same for refine="fast" (the "optimal" polish on a fixed budget)
 POLISH_RTOL = 1e-4  # a problem's polish stops when a Gauss-Newton step gains less (relative merit)
 DEFAULT_ALPHA_T = 50.0  # time weight of refine="optimal" (the reference optimizer's default)
 

@@ -245,3 +245,9 @@ def test_previous_checkpoint_rows_beside_this_runs(result, tmp_path):
     assert main(base + ["--n", str(N + 1)]) == 2  # other problems
     same = [a if a != str(other) else res["settings"]["checkpoint"] for a in base]
     assert main(same + ["--n", str(N)]) == 2  # its own checkpoint
+
+
+def test_the_fast_rows_label_names_the_budget():
+    from se3gym.generator.plan import FAST_POLISH_ITERATIONS
+
+    assert f"{FAST_POLISH_ITERATIONS} steps" in methods.METHODS["fast"]

@@ -96,20 +96,23 @@ def test_pretrain_config_is_the_paper_architecture():
     assert (net.width, net.depth, run.train.batch, run.generator.degree) == (384, 4, 512, 12)
     assert 50 <= run.loss.el_points <= 100
     assert run.train.curriculum[0][:2] == (1, 1) and run.train.curriculum[-1][:2] == (5, 3)
-    # the continued runs train the same model on the same loss, each from the export before it
+    # the shipped model's chain: the continued runs train the same model on the same loss, each from
+    # the export before it (never from assets/generator.pt, which is the chain's last export)
     chain = ["continue", "continue_weighted", "continue_weighted_2", "continue_weighted_3", "continue_weighted_4"]
-    runs = {n: RunConfig.from_toml(ASSETS / "configs" / f"{n}.toml") for n in chain}
+    runs = {"pretrain": run} | {n: RunConfig.from_toml(ASSETS / "configs" / f"{n}.toml") for n in chain}
     for name, r in runs.items():
         assert r.generator == run.generator and r.loss == run.loss, name
-    assert runs["continue_weighted"].train.init == "assets/generator.pt"
-    for a, b in zip(chain[1:], chain[2:]):
+    names = ["pretrain"] + chain
+    for a, b in zip(names, names[1:]):
         assert runs[b].train.init == runs[a].train.export, (a, b)
+    assert all(not r.train.export.startswith("assets/") for r in runs.values())
     assert runs["continue_weighted_3"].train.family_weights == {"WB": 4.0, "WCB": 4.0}
     # the control of pass 1: the same run without the weights (the even split), into its own folder
     control = RunConfig.from_toml(ASSETS / "configs" / "continue_unweighted.toml")
     w1 = runs["continue_weighted"]
     assert control.generator == w1.generator and control.loss == w1.loss
     assert control.train.family_weights in (None, {}) and w1.train.family_weights == {"WB": 3.0, "WCB": 3.0}
+    assert control.train.init == w1.train.init == runs["continue"].train.export
     assert dataclasses.replace(control.train, family_weights=w1.train.family_weights, out_dir=w1.train.out_dir,
                                export=w1.train.export) == w1.train
 
