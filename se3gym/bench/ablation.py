@@ -32,7 +32,7 @@ import copy
 import time
 from pathlib import Path
 
-from se3gym.bench.common import machine_info, markdown_table, write_results
+from se3gym.bench.common import earlier_result, machine_info, markdown_table, write_results
 from se3gym.bench.methods import (
     COLUMNS, _fmt, add_common_args, benchmark_problems, cell, command_line, figures, mean_std, parse_list,
     settings,
@@ -136,15 +136,8 @@ _REUSE_SETTINGS = ("n", "seed", "config", "steps", "batch", "n_steps", "n_points
 
 def _stored_variants(args: argparse.Namespace, variants: list[str]) -> dict:
     """The ``--variants-from`` file's payload, checked: same settings, every requested variant present."""
-    import json
-
-    try:
-        stored = json.loads(Path(args.variants_from).read_text())
-        saved = stored["settings"]
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise ValueError(f"--variants-from {args.variants_from}: not an ablation result file ({e})") from None
-    differ = [f"{k} {saved.get(k)!r} (here {getattr(args, k)!r})" for k in _REUSE_SETTINGS
-              if str(saved.get(k)) != str(getattr(args, k))]
+    stored, differ = earlier_result(args.variants_from, "--variants-from", "an ablation result file",
+                                    _REUSE_SETTINGS, args)
     if differ:
         raise ValueError(f"--variants-from {args.variants_from} was made with other settings: " + ", ".join(differ))
     missing = [v for v in variants if v not in stored.get("samples", {}) or v not in stored.get("training", {})]

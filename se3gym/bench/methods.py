@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from se3gym.bench.common import RESULTS_DIR, machine_info, markdown_table, write_results
+from se3gym.bench.common import RESULTS_DIR, earlier_result, machine_info, markdown_table, write_results
 
 METHODS = {"ours": "Ours", "refine": "Ours + refinement", "polish": "Ours + energy refinement",
            "polish-free": "Ours + energy refinement (free T)",
@@ -388,14 +388,11 @@ def duration_table(records: dict, families: list[str]) -> tuple[str, dict]:
 def previous_ratios(path: Path, args: argparse.Namespace, families: list[str], sha256: str) -> dict:
     """``--previous``: the per-problem objective figures of an earlier ``methods.json`` made on the same
     problems (``n``, ``seed``, every family) with another checkpoint; errors name what differs."""
-    import json
-
-    try:
-        prev = json.loads(Path(path).read_text())
-        saved, ratios, ck = prev["settings"], prev["objective_ratio"], prev["checkpoint"]["sha256"]
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise ValueError(f"--previous {path}: not a methods result with per-problem objective rows ({e})") from None
-    differ = [f"{k} {saved.get(k)!r} (here {getattr(args, k)!r})" for k in ("n", "seed") if saved.get(k) != getattr(args, k)]
+    prev, differ = earlier_result(path, "--previous", "a methods result with per-problem objective rows",
+                                  ("n", "seed"), args, need=("objective_ratio", "checkpoint"))
+    ratios, ck = prev["objective_ratio"], (prev["checkpoint"] or {}).get("sha256")
+    if ck is None:
+        raise ValueError(f"--previous {path}: not a methods result with per-problem objective rows (no checkpoint hash)")
     differ += [f"family {f} missing" for f in families if f not in ratios]
     if differ:
         raise ValueError(f"--previous {path} is not on this run's problems: " + ", ".join(differ))
@@ -424,8 +421,8 @@ def ratio_table(records: dict, families: list[str], previous: dict | None = None
             out[fam][m] = st
             rows.append([fam, METHODS[m], _fmt(st["median"]), _fmt(st["p90"]), _fmt(st["worst"]),
                          f"{st['above_2x']}/{st['n']}", f"{100 * st['within_1_2x']:.0f} %"])
-        for m, st in (previous or {}).get("objective_ratio", {}).get(fam, {}).items():
-            label = previous.get("labels", {}).get(m, METHODS.get(m, m))  # its own label (e.g. another budget)
+        for m, st in (previous["objective_ratio"].get(fam, {}) if previous else {}).items():
+            label = previous["labels"].get(m, METHODS.get(m, m))  # its own label (e.g. another budget)
             rows.append([fam, f"{label}, previous checkpoint `{previous['checkpoint'][:8]}`",
                          _fmt(st["median"]), _fmt(st["p90"]), _fmt(st["worst"]), f"{st['above_2x']}/{st['n']}",
                          f"{100 * st['within_1_2x']:.0f} %"])

@@ -10,6 +10,7 @@ residual RMS, finiteness and ``T <= T_max``. :func:`reference` solves the same p
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import torch
 from torch import Tensor
@@ -119,8 +120,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True, help="JSON file to write")
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
-    from pathlib import Path
-
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)  # before the work: a missing folder lost the results
     torch.set_num_threads(args.threads)
     gen = Generator.pretrained() if args.checkpoint is None else Generator.load(args.checkpoint)

@@ -21,8 +21,6 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from se3gym.geometry import se3
-from se3gym.trajectory.jets import gauss_legendre
 
 #: Numbers of stiffest directions whose share is reported.
 TOP_K = (1, 3, 6, 12)
@@ -68,7 +66,7 @@ def excess_spectrum(gen, ps, *, iterations: int = 60, n_steps: int = 64, top_k=T
         ``J_s`` at ``c*`` (both at the network's T).
     """
     from se3gym.generator.plan import _setup64
-    from se3gym.generator.polish import christoffel, polish_energy, residual_jacobian
+    from se3gym.generator.polish import _PolishProblem, polish_energy, residual_jacobian
     from se3gym.generator.refine import pose_jacobian
 
     bd, W = ps.boundary(), ps.W.to(torch.float64)
@@ -76,9 +74,10 @@ def excess_spectrum(gen, ps, *, iterations: int = 60, n_steps: int = 64, top_k=T
         a0, M, c, T, g = _setup64(gen, gen.raw(bd, W), bd)
         pol = polish_energy(a0, M, c, T, g, W, gen.s, n_steps, iterations=iterations, rtol=1e-6)
         a = a0 + pol.c @ M
-        nodes, weights = gauss_legendre(gen.s * (M.shape[1] - 1) + 1, torch.float64)
-        _, J = residual_jacobian(a, T, torch.linalg.cholesky(W), gen.s, M, nodes, weights.sqrt(), christoffel(W))
-        _, Jp = pose_jacobian(a, T, se3.inverse(se3.exp(se3.log(g, check=False))), n_steps, M)
+        # the polish's own arrays: quadrature rule, Cholesky factors, Christoffel array, goal, pose grid
+        prob = _PolishProblem(a0, M, g, W, gen.s, n_steps, None, 0.0)
+        _, J = residual_jacobian(a, T, prob.L, gen.s, M, prob.nodes, prob.sw, prob.gamma)
+        _, Jp = pose_jacobian(a, T, prob.g_inv, n_steps, M, grid=prob.grid)
         out = tangent_spectrum(2.0 * J.transpose(-1, -2) @ J, Jp, (c - pol.c).flatten(-2), top_k)
     out["energy_ratio"] = pol.initial_energy / pol.energy
     return out
